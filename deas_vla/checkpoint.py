@@ -51,7 +51,9 @@ def atomic_write_json(obj: Any, path: str | os.PathLike) -> None:
     atomic_write_bytes((json.dumps(obj, indent=2, sort_keys=True) + "\n").encode(), path)
 
 
-def atomic_save_safetensors(tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None) -> None:
+def atomic_save_safetensors(
+    tensors: dict[str, torch.Tensor], path: str | os.PathLike, metadata: dict | None = None
+) -> None:
     """``safetensors.torch.save_file`` through a temporary file and an atomic rename."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -80,7 +82,9 @@ def optimizer_to_tensors(optimizer: torch.optim.Optimizer) -> tuple[dict[str, to
     return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
 
 
-def optimizer_from_tensors(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict) -> None:
+def optimizer_from_tensors(
+    optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Tensor], meta: dict
+) -> None:
     state: dict[int, dict[str, Any]] = {}
     for key, value in tensors.items():
         _, pid, name = key.split(".", 2)
@@ -108,7 +112,9 @@ def save_checkpoint(
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".tmp-step-{step:08d}-"))
     try:
         for stem, tdict in tensors.items():
-            save_file({k: v.detach().contiguous().cpu() for k, v in tdict.items()}, str(tmp / f"{stem}.safetensors"))
+            save_file(
+                {k: v.detach().contiguous().cpu() for k, v in tdict.items()}, str(tmp / f"{stem}.safetensors")
+            )
         (tmp / "state.json").write_text(json.dumps(state, indent=2, sort_keys=True))
         for f in tmp.iterdir():
             with open(f, "rb") as fh:

@@ -98,7 +98,9 @@ class EnsembleMLP(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:], strict=True):
             bound = 1.0 / math.sqrt(max(fan_in, 1))
-            self.weights.append(nn.Parameter(torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound)))
+            self.weights.append(
+                nn.Parameter(torch.empty(num_members, fan_in, fan_out).uniform_(-bound, bound))
+            )
             self.biases.append(nn.Parameter(torch.empty(num_members, 1, fan_out).uniform_(-bound, bound)))
         self.ln_weights = nn.ParameterList([nn.Parameter(torch.ones(num_members, 1, h)) for h in hidden])
         self.ln_biases = nn.ParameterList([nn.Parameter(torch.zeros(num_members, 1, h)) for h in hidden])
@@ -139,7 +141,11 @@ class Critic(nn.Module):
         chunk_dim = c.horizon * c.action_dim
         self.q = EnsembleMLP(c.num_q, [c.embedding_dim, c.proprio_dim, chunk_dim], c.q_hidden, c.num_bins)
         self.v = EnsembleMLP(1, [c.embedding_dim, c.proprio_dim], c.v_hidden, c.num_bins)
-        for name, dim in (("embedding", c.embedding_dim), ("proprio", c.proprio_dim), ("action", c.action_dim)):
+        for name, dim in (
+            ("embedding", c.embedding_dim),
+            ("proprio", c.proprio_dim),
+            ("action", c.action_dim),
+        ):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
             self.register_buffer(f"{name}_std", torch.ones(dim))
 
@@ -149,11 +155,15 @@ class Critic(nn.Module):
         buf_mean, buf_std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
         mean, std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
         if mean.shape != buf_mean.shape or std.shape != buf_std.shape:
-            raise DeasError(f"{name} statistics have shape {tuple(mean.shape)}, expected {tuple(buf_mean.shape)}")
+            raise DeasError(
+                f"{name} statistics have shape {tuple(mean.shape)}, expected {tuple(buf_mean.shape)}"
+            )
         buf_mean.copy_(mean)
         buf_std.copy_(std.clamp_min(1e-6))
 
-    def _state_parts(self, embedding: torch.Tensor | None, proprio: torch.Tensor | None) -> list[torch.Tensor]:
+    def _state_parts(
+        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None
+    ) -> list[torch.Tensor]:
         c = self.config
         dev = self.embedding_mean.device
         given = [x for x in (embedding, proprio) if x is not None]
@@ -194,7 +204,9 @@ class Critic(nn.Module):
 
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
-    def score(self, embedding: torch.Tensor | None, proprio: torch.Tensor | None, chunks: torch.Tensor) -> torch.Tensor:
+    def score(
+        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None, chunks: torch.Tensor
+    ) -> torch.Tensor:
         """Q of each candidate chunk as the minimum over heads: ``(B, De), (B, Dp), (B, N, H, A) -> (B, N)``."""
         return self.hl.to_value(self.q_logits(embedding, proprio, chunks)).amin(0)
 
@@ -206,7 +218,7 @@ class Critic(nn.Module):
     # ---- persistence --------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:
         """Write ``config.json`` and ``model.safetensors`` into ``directory`` (each file atomically)."""
-        from deas_vla.checkpoint import atomic_write_json, atomic_save_safetensors
+        from deas_vla.checkpoint import atomic_save_safetensors, atomic_write_json
 
         directory = Path(directory)
         directory.mkdir(parents=True, exist_ok=True)
@@ -237,6 +249,8 @@ class Critic(nn.Module):
         missing = sorted(set(expected) - set(state))
         wrong = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
         if missing or wrong:
-            raise DeasError(f"{w_path}: does not match {cfg_path} (missing {missing[:5]}, wrong shape {wrong[:5]})")
+            raise DeasError(
+                f"{w_path}: does not match {cfg_path} (missing {missing[:5]}, wrong shape {wrong[:5]})"
+            )
         model.load_state_dict(state, strict=True)
         return model.to(device).eval()

@@ -38,7 +38,9 @@ def q_loss(q_logits: torch.Tensor, target_probs: torch.Tensor) -> torch.Tensor:
     return soft_cross_entropy(target_probs.unsqueeze(0), q_logits).mean(-1).sum()
 
 
-def bellman_target(chunk_return: torch.Tensor, discount: torch.Tensor, next_value: torch.Tensor) -> torch.Tensor:
+def bellman_target(
+    chunk_return: torch.Tensor, discount: torch.Tensor, next_value: torch.Tensor
+) -> torch.Tensor:
     """``y = sum_k gamma1^k r_{t+k} + gamma2^H (1 - terminal) V(s_{t+H})`` (paper Eq. 5's mean).
 
     ``discount`` is ``gamma2^H * (1 - terminal)`` per sample; all three are ``(B,)``.
