@@ -1,0 +1,52 @@
+# Set-up and entry points. `make demo` and `make test` are the README's two commands: each one
+# creates the virtual environment from pyproject.toml's extras on first use.
+SHELL := /bin/bash
+# lerobot 0.6.1 needs Python 3.12 (pyenv's shim answers `python3.12` only when that version is selected).
+PY312 ?= $(shell for p in python3.12 $$HOME/.pyenv/versions/3.12*/bin/python3.12 /usr/bin/python3.12; do \
+	$$p -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null && { echo $$p; break; }; done)
+PY311 ?= $(shell for p in python3.11 $$HOME/.pyenv/versions/3.11*/bin/python3.11 /usr/bin/python3.11; do \
+	$$p -c 'import sys; assert sys.version_info[:2] == (3, 11)' 2>/dev/null && { echo $$p; break; }; done)
+VENV := .venv
+CORE_VENV := .venv-core
+PYTEST_ARGS ?=
+
+.PHONY: setup demo test test-full test-core lint bench clean
+
+$(VENV)/.installed: pyproject.toml
+	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (lerobot 0.6.1 needs it); set PY312=/path/to/python3.12"; exit 2; }
+	$(PY312) -m venv $(VENV)
+	$(VENV)/bin/pip install -q --upgrade pip
+	$(VENV)/bin/pip install -q -e '.[all]'
+	touch $@
+
+# The core alone on Python 3.11 and the CPU torch wheel, without lerobot/robosuite/transformers.
+$(CORE_VENV)/.installed: pyproject.toml
+	@test -n "$(PY311)" || { echo "error: Python 3.11 not found; set PY311=/path/to/python3.11"; exit 2; }
+	$(PY311) -m venv $(CORE_VENV)
+	$(CORE_VENV)/bin/pip install -q --upgrade pip
+	$(CORE_VENV)/bin/pip install -q 'torch==2.13.0'
+	$(CORE_VENV)/bin/pip install -q -e '.[dev]'
+	touch $@
+
+setup: $(VENV)/.installed
+
+demo: $(VENV)/.installed
+	MUJOCO_GL=egl $(VENV)/bin/deas-vla demo --quick
+
+test: test-full test-core
+
+test-full: $(VENV)/.installed
+	MUJOCO_GL=egl $(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
+
+test-core: $(CORE_VENV)/.installed
+	$(CORE_VENV)/bin/python -c "import sys, deas_vla; heavy = {'lerobot', 'robosuite', 'transformers', 'mujoco'} & set(sys.modules); assert not heavy, heavy"
+	$(CORE_VENV)/bin/python -m pytest -q tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py $(PYTEST_ARGS)
+
+lint: $(VENV)/.installed
+	$(VENV)/bin/ruff check .
+
+bench: $(VENV)/.installed
+	$(VENV)/bin/python benchmarks/train_throughput.py
+
+clean:
+	rm -rf $(VENV) $(CORE_VENV) runs
