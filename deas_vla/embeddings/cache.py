@@ -1,0 +1,552 @@
+"""The on-disk embedding cache: ``deas-vla embed`` writes it once, every critic run reads it.
+
+Layout of ``cache/``::
+
+    meta.json                 format, encoder fingerprint, dataset fingerprint, shard plan, status
+    index.safetensors         episode_index (T,) int64, frame_index (T,) int64: row r <-> (episode, frame)
+    shards/shard-00000.safetensors   while writing: embedding (n_i, D) float32 per group of episodes
+    embeddings.safetensors    when complete: embedding (T, D) float32, rows in dataset order
+
+Rows follow the dataset order of :func:`deas_vla.data.load.load_rollouts`. Shards are written to a
+temporary file and renamed, so an interrupted run leaves only whole shards; ``--resume`` computes
+only the missing ones (batches never cross shards, so a resumed cache equals one written in one
+go). When every shard exists they are joined into ``embeddings.safetensors`` (streamed, also
+atomic) and removed. A cache is bound to one encoder fingerprint and one dataset fingerprint (frame
+count, the (episode, frame) index, a hash of the actions): writing with another encoder into it,
+or reading it for another dataset, is refused.
+
+:func:`load_embedding_cache` memory-maps ``embeddings.safetensors`` (copy-on-write), so a critic
+run reads the features without loading them all and calls no encoder.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from deas_vla.data.episodes import Rollouts
+from deas_vla.embeddings.base import Encoder, fingerprint_mismatch
+from deas_vla.errors import DeasError
+
+CACHE_FORMAT = "deas-vla-embedding-cache"
+CACHE_VERSION = 1
+META_FILE = "meta.json"
+INDEX_FILE = "index.safetensors"
+EMBEDDINGS_FILE = "embeddings.safetensors"
+SHARD_DIR = "shards"
+TENSOR_NAME = "embedding"
+
+
+# ---- fingerprints ---------------------------------------------------------------------------------
+def row_index(rollouts: Rollouts) -> tuple[np.ndarray, np.ndarray]:
+    """``(episode_index (T,), frame_index (T,))`` int64 of every row of ``rollouts``."""
+    episodes = np.repeat(rollouts.episode_index.astype(np.int64), rollouts.episode_lengths)
+    if rollouts.frame_index is not None:
+        frames = rollouts.frame_index.astype(np.int64)
+    else:
+        frames = np.concatenate([np.arange(n, dtype=np.int64) for n in rollouts.episode_lengths])
+    return episodes, frames
+
+
+def _digest(*arrays: np.ndarray) -> str:
+    h = hashlib.sha256()
+    for a in arrays:
+        a = np.ascontiguousarray(a)
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    return h.hexdigest()[:16]
+
+
+def dataset_fingerprint(rollouts: Rollouts) -> dict[str, Any]:
+    """What identifies the dataset a cache belongs to (``source`` is informational)."""
+    episodes, frames = row_index(rollouts)
+    return {
+        "source": str(rollouts.source),
+        "format": rollouts.format,
+        "num_episodes": rollouts.num_episodes,
+        "num_frames": rollouts.num_frames,
+        "index_hash": _digest(episodes, frames),
+        "action_key": rollouts.keys.get("action", "action"),
+        "action_hash": _digest(rollouts.action.astype(np.float32)),
+    }
+
+
+# ---- safetensors helpers ------------------------------------------------------------------------
+def _write_streamed(
+    path: Path, shape: tuple[int, int], chunks: Iterator[np.ndarray], metadata: dict[str, str]
+) -> None:
+    """Write one float32 tensor ``TENSOR_NAME`` of ``shape`` as safetensors from row chunks, atomically."""
+    nbytes = int(shape[0]) * int(shape[1]) * 4
+    header = {
+        TENSOR_NAME: {"dtype": "F32", "shape": list(shape), "data_offsets": [0, nbytes]},
+        "__metadata__": metadata,
+    }
+    raw = json.dumps(header, separators=(",", ":")).encode()
+    raw += b" " * (-len(raw) % 8)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    written = 0
+    with open(tmp, "wb") as fh:
+        fh.write(len(raw).to_bytes(8, "little"))
+        fh.write(raw)
+        for chunk in chunks:
+            data = np.ascontiguousarray(chunk, dtype="<f4")
+            fh.write(data.tobytes())
+            written += data.nbytes
+        fh.flush()
+        os.fsync(fh.fileno())
+    if written != nbytes:
+        tmp.unlink()
+        raise DeasError(f"{path}: wrote {written} bytes of embeddings, expected {nbytes}")
+    os.replace(tmp, path)
+
+
+def _memmap(path: Path) -> np.ndarray:
+    """``(T, D)`` float32 copy-on-write memory map of the tensor in a safetensors file."""
+    try:
+        with open(path, "rb") as fh:
+            n = int.from_bytes(fh.read(8), "little")
+            header = json.loads(fh.read(n))
+        entry = header[TENSOR_NAME]
+    except (OSError, ValueError, KeyError) as exc:
+        raise DeasError(f"{path}: not a readable embedding file ({exc})") from exc
+    if entry["dtype"] != "F32" or len(entry["shape"]) != 2:
+        raise DeasError(
+            f"{path}: expected a 2-d F32 '{TENSOR_NAME}', found {entry['dtype']} {entry['shape']}"
+        )
+    start, end = entry["data_offsets"]
+    shape = tuple(int(s) for s in entry["shape"])
+    if end - start != shape[0] * shape[1] * 4 or path.stat().st_size < 8 + n + end:
+        raise DeasError(f"{path}: truncated ({path.stat().st_size} bytes for a {shape} tensor)")
+    return np.memmap(path, dtype="<f4", mode="c", offset=8 + n + start, shape=shape)
+
+
+def _atomic_json(path: Path, obj: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2))
+    os.replace(tmp, path)
+
+
+def _read_meta(cache_dir: Path) -> dict:
+    path = cache_dir / META_FILE
+    if not path.is_file():
+        raise DeasError(
+            f"{cache_dir}: not an embedding cache (no {META_FILE}); build one with `deas-vla embed`"
+        )
+    try:
+        meta = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DeasError(f"{path}: cannot read ({exc})") from exc
+    if meta.get("format") != CACHE_FORMAT or meta.get("version") != CACHE_VERSION:
+        raise DeasError(
+            f"{path}: not a deas-vla embedding cache of version {CACHE_VERSION} "
+            f"(format {meta.get('format')!r}, version {meta.get('version')!r})"
+        )
+    return meta
+
+
+def _dataset_mismatch(expected: dict, actual: dict) -> str | None:
+    keys = ("format", "num_episodes", "num_frames", "index_hash", "action_key", "action_hash")
+    diffs = [
+        f"{k}: {expected.get(k)!r} vs {actual.get(k)!r}" for k in keys if expected.get(k) != actual.get(k)
+    ]
+    return "; ".join(diffs) if diffs else None
+
+
+# ---- writing --------------------------------------------------------------------------------------
+def _plan_shards(lengths: np.ndarray, shard_frames: int) -> list[dict[str, Any]]:
+    """Consecutive groups of whole episodes with at least ``shard_frames`` rows (the last may be smaller)."""
+    shards, first, row, size = [], 0, 0, 0
+    for e, n in enumerate(lengths.tolist()):
+        size += n
+        if size >= shard_frames or e == len(lengths) - 1:
+            name = f"{SHARD_DIR}/shard-{len(shards):05d}.safetensors"
+            shards.append({"file": name, "episodes": [first, e + 1], "rows": [row, row + size]})
+            first, row, size = e + 1, row + size, 0
+    return shards
+
+
+def _shard_is_valid(path: Path, rows: int, dim: int) -> bool:
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return tuple(f.get_slice(TENSOR_NAME).get_shape()) == (rows, dim)
+    except Exception:  # a foreign or damaged file: recompute the shard
+        return False
+
+
+class _Source:
+    """Per-episode inputs of an encoder: camera frames, tasks and state, in ``rollouts`` order."""
+
+    def __init__(self, dataset: Path, rollouts: Rollouts, encoder: Encoder) -> None:
+        self.rollouts = rollouts
+        self.encoder = encoder
+        self.frames = None
+        self.frame_episode: dict[int, int] = {}
+        if encoder.image_keys:
+            from deas_vla.embeddings.video import LeRobotFrames
+
+            self.frames = LeRobotFrames(dataset)
+            self.frames.check_keys(list(encoder.image_keys))
+            self.frame_episode = {int(ep): i for i, ep in enumerate(self.frames.episode_ids)}
+        self.frame_index = row_index(rollouts)[1]
+
+    def episode(self, e: int) -> tuple[dict[str, np.ndarray], list[str], np.ndarray | None]:
+        r = self.rollouts
+        rows = slice(int(r.episode_starts[e]), int(r.episode_starts[e] + r.episode_lengths[e]))
+        state = r.state[rows] if self.encoder.state_keys else None
+        tasks = [r.tasks[e] if e < len(r.tasks) else ""] * int(r.episode_lengths[e])
+        images: dict[str, np.ndarray] = {}
+        if self.frames is not None:
+            ep_id = int(r.episode_index[e])
+            fe = self.frame_episode.get(ep_id)
+            f = self.frames
+            if fe is None or not np.array_equal(
+                f.rows.frame_index[f.episode_starts[fe] : f.episode_starts[fe] + f.episode_lengths[fe]],
+                self.frame_index[rows],
+            ):
+                raise DeasError(
+                    f"{f.root}: the frames of episode {ep_id} in data/ disagree with the dataset index"
+                )
+            start = int(f.episode_starts[fe])
+            tasks = [str(t) for t in f.rows.task[start : start + int(f.episode_lengths[fe])]]
+            images = {k: f.episode_frames(fe, k) for k in self.encoder.image_keys}
+        steps = int(getattr(self.encoder, "history", 1))
+        if steps > 1:  # row t gets frames t-steps+1 .. t of its episode, the first repeated at the start
+            n = int(r.episode_lengths[e])
+            idx = np.maximum(np.arange(n)[:, None] + np.arange(1 - steps, 1)[None, :], 0)
+            images = {k: v[idx] for k, v in images.items()}
+            state = None if state is None else state[idx]
+        return images, tasks, state
+
+    def batches(
+        self, first: int, last: int, batch_size: int
+    ) -> Iterator[tuple[dict, list[str], torch.Tensor | None]]:
+        """Batches of at most ``batch_size`` rows over episodes ``first..last-1`` (episodes may share a batch)."""
+        buf: list[tuple[dict[str, np.ndarray], list[str], np.ndarray | None]] = []
+        held = 0
+        for e in range(first, last):
+            item = self.episode(e)
+            buf.append(item)
+            held += len(item[1])
+            while held >= batch_size:
+                batch, buf, held = _take(buf, batch_size)
+                yield batch
+        if held:
+            batch, _, _ = _take(buf, held)
+            yield batch
+
+
+def _take(buf: list, n: int) -> tuple[tuple[dict, list[str], torch.Tensor | None], list, int]:
+    """Split the first ``n`` rows off the buffered episodes; return (batch, rest, rows left)."""
+    images: dict[str, list[np.ndarray]] = {}
+    tasks: list[str] = []
+    states: list[np.ndarray] = []
+    rest = []
+    need = n
+    for imgs, tks, st in buf:
+        if need <= 0:
+            rest.append((imgs, tks, st))
+            continue
+        k = min(need, len(tks))
+        for key, arr in imgs.items():
+            images.setdefault(key, []).append(arr[:k])
+        tasks.extend(tks[:k])
+        if st is not None:
+            states.append(st[:k])
+        if k < len(tks):
+            rest.append(
+                ({key: arr[k:] for key, arr in imgs.items()}, tks[k:], None if st is None else st[k:])
+            )
+        need -= k
+    batch_images = {  # (..., H, W, C) -> (..., C, H, W)
+        key: torch.from_numpy(np.concatenate(parts)).movedim(-1, -3).contiguous()
+        for key, parts in images.items()
+    }
+    state = torch.from_numpy(np.concatenate(states).astype(np.float32)) if states else None
+    return (batch_images, tasks, state), rest, sum(len(t) for _, t, _ in rest)
+
+
+def write_embedding_cache(
+    dataset: str | Path,
+    encoder: Encoder,
+    output: str | Path,
+    *,
+    batch_size: int = 32,
+    shard_frames: int = 2048,
+    resume: bool = False,
+    progress: bool = True,
+) -> Path:
+    """Embed every frame of ``dataset`` with ``encoder`` into the cache folder ``output``.
+
+    ``resume=True`` continues an unfinished cache of the same encoder and dataset, computing only
+    the shards that are missing. A complete cache of the same encoder and dataset is left as is.
+    Returns ``output``. Raises DeasError for a cache of another encoder or dataset, a folder that
+    is not a cache, camera or state keys the dataset lacks, and unreadable videos.
+    """
+    from safetensors.numpy import save_file
+    from tqdm.auto import tqdm
+
+    from deas_vla.data.load import load_rollouts
+
+    if batch_size < 1 or shard_frames < 1:
+        raise DeasError(f"--batch-size ({batch_size}) and --shard-frames ({shard_frames}) must be >= 1")
+    dataset, out = Path(dataset), Path(output)
+    rollouts = load_rollouts(
+        dataset,
+        state_key=",".join(encoder.state_keys) or None,
+        reward_key=None,
+        success_key=None,
+        done_key=None,
+    )
+    source = _Source(dataset, rollouts, encoder)  # checks camera keys before anything is written
+    enc_fp, ds_fp = encoder.fingerprint, dataset_fingerprint(rollouts)
+    meta = _open_for_writing(out, enc_fp, ds_fp, resume)
+    if meta is None:
+        episodes, frames = row_index(rollouts)
+        meta = {
+            "format": CACHE_FORMAT,
+            "version": CACHE_VERSION,
+            "complete": False,
+            "encoder": enc_fp,
+            "dataset": ds_fp,
+            "dim": encoder.dim,
+            "num_frames": rollouts.num_frames,
+            "dtype": "float32",
+            "shard_frames": int(shard_frames),
+            "shards": _plan_shards(rollouts.episode_lengths, shard_frames),
+        }
+        (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
+        save_file({"episode_index": episodes, "frame_index": frames}, str(out / INDEX_FILE))
+        _atomic_json(out / META_FILE, meta)
+    elif meta["complete"]:
+        print(f"{out}: embedding cache already complete ({meta['num_frames']} frames x {meta['dim']})")
+        return out
+    for stale in (out / SHARD_DIR).glob(".*.tmp-*"):
+        stale.unlink()
+
+    dim = int(meta["dim"])
+    todo = [
+        s for s in meta["shards"] if not _shard_is_valid(out / s["file"], s["rows"][1] - s["rows"][0], dim)
+    ]
+    done_rows = meta["num_frames"] - sum(s["rows"][1] - s["rows"][0] for s in todo)
+    bar = tqdm(total=meta["num_frames"], initial=done_rows, unit="frame", desc="embed", disable=not progress)
+    for shard in todo:
+        parts = []
+        for images, tasks, state in source.batches(*shard["episodes"], batch_size):
+            emb = encoder.encode(images, tasks, state)
+            if emb.ndim != 2 or emb.shape != (len(tasks), dim):
+                raise DeasError(
+                    f"encoder returned {tuple(emb.shape)} for {len(tasks)} frames, expected (B, {dim})"
+                )
+            parts.append(emb.detach().to("cpu", torch.float32).numpy())
+            bar.update(len(tasks))
+        path = out / shard["file"]
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        save_file({TENSOR_NAME: np.concatenate(parts)}, str(tmp))
+        os.replace(tmp, path)
+    bar.close()
+
+    def chunks() -> Iterator[np.ndarray]:
+        from safetensors import safe_open
+
+        for s in meta["shards"]:
+            with safe_open(str(out / s["file"]), framework="numpy") as f:
+                yield f.get_tensor(TENSOR_NAME)
+
+    _write_streamed(out / EMBEDDINGS_FILE, (meta["num_frames"], dim), chunks(), {"format": CACHE_FORMAT})
+    meta["complete"] = True
+    _atomic_json(out / META_FILE, meta)
+    for s in meta["shards"]:
+        (out / s["file"]).unlink()
+    (out / SHARD_DIR).rmdir()
+    return out
+
+
+def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict, resume: bool) -> dict | None:
+    """The existing cache's meta when it may be continued, ``None`` for a fresh folder."""
+    if not (out / META_FILE).is_file():
+        if out.exists() and (not out.is_dir() or any(out.iterdir())):
+            raise DeasError(f"{out}: exists and is not an embedding cache; refusing to write into it")
+        return None
+    meta = _read_meta(out)
+    diff = fingerprint_mismatch(meta["encoder"], enc_fp)
+    if diff:
+        raise DeasError(
+            f"{out}: refusing to mix embeddings: the cache holds encoder {_short(meta['encoder'])}, this run "
+            f"uses {_short(enc_fp)} ({diff}); choose another --output or delete {out}"
+        )
+    diff = _dataset_mismatch(meta["dataset"], ds_fp)
+    if diff:
+        raise DeasError(
+            f"{out}: the cache belongs to another dataset ({meta['dataset'].get('source')}), not "
+            f"{ds_fp['source']} ({diff}); choose another --output or delete {out}"
+        )
+    if not meta["complete"] and not resume:
+        raise DeasError(
+            f"{out}: holds an unfinished embedding cache of this encoder; pass --resume to continue it"
+        )
+    return meta
+
+
+def _short(fp: dict) -> str:
+    name = fp.get("id") or fp.get("keys") or fp.get("key") or ""
+    return f"{fp.get('source')}:{name} (dim {fp.get('dim')})"
+
+
+# ---- reading --------------------------------------------------------------------------------------
+def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.ndarray, dict[str, Any]]:
+    """The cached embeddings of ``rollouts``' rows and the encoder fingerprint they were made with.
+
+    Returns ``(embedding (T, D) float32, fingerprint)``; row ``t`` belongs to row ``t`` of
+    ``rollouts``. The array is a copy-on-write memory map of ``embeddings.safetensors`` when the
+    rows are in the cached order (always the case for a cache of the same dataset read by
+    ``load_rollouts``), else a gathered copy. Raises DeasError when the folder is not a (complete)
+    cache, when the frame count differs, or when the cache was made from another dataset.
+    """
+    cache_dir = Path(cache_dir)
+    meta = _read_meta(cache_dir)
+    ds = meta["dataset"]
+    if not meta.get("complete"):
+        n_done = sum((cache_dir / s["file"]).is_file() for s in meta["shards"])
+        raise DeasError(
+            f"{cache_dir}: unfinished embedding cache ({n_done} of {len(meta['shards'])} shards); "
+            "rerun `deas-vla embed` with the same arguments and --resume"
+        )
+    if rollouts.num_frames != ds["num_frames"] or rollouts.num_episodes != ds["num_episodes"]:
+        raise DeasError(
+            f"{cache_dir}: frame count mismatch: the cache holds {ds['num_frames']} frames of "
+            f"{ds['num_episodes']} episodes (from {ds['source']}), the dataset {rollouts.source} has "
+            f"{rollouts.num_frames} frames of {rollouts.num_episodes} episodes"
+        )
+    from safetensors.numpy import load_file
+
+    try:
+        index = load_file(str(cache_dir / INDEX_FILE))
+    except Exception as exc:  # safetensors raises its own error types for missing or damaged files
+        raise DeasError(f"{cache_dir / INDEX_FILE}: cannot read the cache index ({exc})") from exc
+    episodes, frames = row_index(rollouts)
+    emb = _memmap(cache_dir / EMBEDDINGS_FILE)
+    if emb.shape != (ds["num_frames"], meta["dim"]):
+        raise DeasError(
+            f"{cache_dir / EMBEDDINGS_FILE}: shape {emb.shape}, meta.json says ({ds['num_frames']}, {meta['dim']})"
+        )
+    same_order = np.array_equal(index["episode_index"], episodes) and np.array_equal(
+        index["frame_index"], frames
+    )
+    rows = None
+    if not same_order:
+        rows = _lookup(index["episode_index"], index["frame_index"], episodes, frames)
+        if rows is None:
+            raise DeasError(
+                f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): its (episode, frame) "
+                f"index differs from that of {rollouts.source}"
+            )
+    if ds.get("action_key") == rollouts.keys.get("action", "action"):
+        action = rollouts.action.astype(np.float32)
+        if rows is not None:
+            action = action[np.argsort(rows)]
+        if _digest(action) != ds["action_hash"]:
+            raise DeasError(
+                f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): same episodes and "
+                f"frames as {rollouts.source} but different '{ds['action_key']}' values"
+            )
+    return (emb if rows is None else np.asarray(emb[rows])), dict(meta["encoder"])
+
+
+def _lookup(cache_ep: np.ndarray, cache_fr: np.ndarray, ep: np.ndarray, fr: np.ndarray) -> np.ndarray | None:
+    """Cache row of each (episode, frame), or ``None`` when one is not in the cache."""
+    keys = cache_ep.astype(np.int64) << 32 | cache_fr.astype(np.int64)
+    order = np.argsort(keys, kind="stable")
+    want = ep.astype(np.int64) << 32 | fr.astype(np.int64)
+    pos = np.searchsorted(keys[order], want)
+    pos = np.clip(pos, 0, len(keys) - 1)
+    rows = order[pos]
+    return rows if np.array_equal(keys[rows], want) else None
+
+
+# ---- CLI ------------------------------------------------------------------------------------------
+def _run(args: argparse.Namespace) -> int:
+    from deas_vla.embeddings.base import encoder_from_spec
+
+    processor_kwargs = {}
+    for item in args.processor_arg:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise DeasError(f"--processor-arg {item!r}: write KEY=VALUE")
+        try:
+            processor_kwargs[key] = json.loads(value)
+        except ValueError:
+            processor_kwargs[key] = value
+    encoder = encoder_from_spec(
+        args.encoder,
+        dataset=args.dataset,
+        image_keys=[k.strip() for k in args.image_keys.split(",") if k.strip()] if args.image_keys else None,
+        layer=args.layer,
+        device=args.device,
+        dtype=args.dtype,
+        local_files_only=args.offline,
+        processor_kwargs=processor_kwargs,
+    )
+    out = write_embedding_cache(
+        args.dataset,
+        encoder,
+        args.output,
+        batch_size=args.batch_size,
+        shard_frames=args.shard_frames,
+        resume=args.resume,
+    )
+    meta = _read_meta(out)
+    print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {_short(meta['encoder'])})")
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "embed",
+        help="precompute frozen embeddings of a dataset into a cache (for train-critic --embeddings)",
+        description="Embed every frame of a rollout dataset once with a frozen encoder and store the features "
+        "as safetensors shards plus an (episode, frame) index. `deas-vla train-critic --embeddings CACHE` "
+        "then reads them without running the encoder.",
+    )
+    p.add_argument(
+        "--dataset", required=True, help="LeRobot v3.0/v2.1 folder (HDF5 files for state: encoders)"
+    )
+    p.add_argument(
+        "--encoder",
+        required=True,
+        help="hub id or local model folder (SmolVLM/Idefics3, PaliGemma, SigLIP, CLIP), policy:<checkpoint>, "
+        "or state:key1,key2",
+    )
+    p.add_argument("--output", required=True, help="cache folder to create (or to continue with --resume)")
+    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder call (default 32)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
+    p.add_argument(
+        "--dtype",
+        default=None,
+        choices=["float32", "bfloat16", "float16"],
+        help="model precision (default: bf16 on GPU)",
+    )
+    p.add_argument(
+        "--image-keys", default=None, help="comma-separated cameras in prompt order (default: all)"
+    )
+    p.add_argument("--layer", type=int, default=-1, help="hidden layer to mean-pool (default -1, the last)")
+    p.add_argument("--shard-frames", type=int, default=2048, help="frames per shard, the unit of resuming")
+    p.add_argument("--resume", action="store_true", help="continue an unfinished cache in --output")
+    p.add_argument("--offline", action="store_true", help="never contact the Hugging Face hub")
+    p.add_argument(
+        "--processor-arg",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="extra processor argument (JSON value), e.g. do_image_splitting=false; repeatable",
+    )
+    p.set_defaults(func=_run)
