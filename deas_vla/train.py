@@ -188,6 +188,12 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
             done_key=cfg.done_key,
             extra_keys=(cfg.stage_key,) if cfg.stage_key else (),
         )
+    longest = int(rollouts.episode_lengths.max())
+    if longest < cfg.horizon:
+        raise DeasError(
+            f"{rollouts.source}: every episode is shorter than H = {cfg.horizon} frames (the longest has {longest}); "
+            "lower --horizon"
+        )
     labels = label_rewards(rollouts, cfg.reward, cfg.terminal, cfg.stage_key, cfg.num_stages)
     emb, fingerprint = _load_embedding(cfg, rollouts)
 
@@ -198,7 +204,7 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
     val_eps, train_eps = np.sort(perm[:n_val]), np.sort(perm[n_val:])
 
     e_t, p_t, a_t = (
-        torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+        torch.from_numpy(np.require(x, dtype=np.float32, requirements=["C", "W"]))  # copies only if needed
         for x in (emb, rollouts.state, rollouts.action)
     )
     common = dict(
@@ -224,7 +230,6 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
         name: _mean_std(x[train_rows]) for name, x in (("embedding", e_t), ("proprio", p_t), ("action", a_t))
     }
 
-    max_len = int(rollouts.episode_lengths.max())
     if cfg.v_min is not None:
         support = (float(cfg.v_min), float(cfg.v_max))
     elif cfg.support == "universal":
@@ -234,13 +239,13 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
             cfg.horizon,
             cfg.gamma1,
             cfg.gamma2,
-            max_len,
+            longest,
         )
     else:
         mc = train.monte_carlo_returns(torch.zeros(rollouts.num_frames))
         support = data_centric_support(mc.numpy())
     return PreparedData(
-        train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support, max_len
+        train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support, longest
     )
 
 

@@ -13,8 +13,9 @@ def dual_discounted(rewards: np.ndarray, horizon: int, gamma1: float, gamma2: fl
     return float(((gamma2**horizon) ** (i // horizon) * gamma1 ** (i % horizon) * rewards).sum())
 
 
-def countdown_rollouts(num_episodes: int = 60, min_len: int = 4, max_len: int = 48, action_dim: int = 2,
-                       seed: int = 0) -> Rollouts:
+def countdown_rollouts(
+    num_episodes: int = 60, min_len: int = 4, max_len: int = 48, action_dim: int = 2, seed: int = 0
+) -> Rollouts:
     """Episodes that succeed after a random number of steps, whatever the actions.
 
     The proprio is the number of steps left before success, so with the ``success-cost`` reward
@@ -33,9 +34,14 @@ def countdown_rollouts(num_episodes: int = 60, min_len: int = 4, max_len: int = 
         success.append(s)
     t = int(lengths.sum())
     return Rollouts(
-        source="<countdown>", format="memory",
+        source="<countdown>",
+        format="memory",
         action=rng.normal(size=(t, action_dim)).astype(np.float32),
-        state=np.concatenate(state), episode_index=np.arange(num_episodes), episode_starts=starts,
-        episode_lengths=lengths, success=np.concatenate(success), frame_index=np.concatenate(
-            [np.arange(n) for n in lengths]), tasks=[""] * num_episodes,
+        state=np.concatenate(state),
+        episode_index=np.arange(num_episodes),
+        episode_starts=starts,
+        episode_lengths=lengths,
+        success=np.concatenate(success),
+        frame_index=np.concatenate([np.arange(n) for n in lengths]),
+        tasks=[""] * num_episodes,
     )

@@ -8,7 +8,16 @@ from deas_vla import Critic, CriticConfig, DeasError
 
 def _critic(**kw) -> Critic:
     torch.manual_seed(0)
-    cfg = dict(embedding_dim=6, proprio_dim=3, action_dim=2, horizon=4, q_hidden=(32, 32), v_hidden=(16,), v_min=-5, v_max=1)
+    cfg = dict(
+        embedding_dim=6,
+        proprio_dim=3,
+        action_dim=2,
+        horizon=4,
+        q_hidden=(32, 32),
+        v_hidden=(16,),
+        v_min=-5,
+        v_max=1,
+    )
     return Critic(CriticConfig(**{**cfg, **kw}))
 
 

@@ -42,10 +42,14 @@ def test_edges_are_biased_inward_but_stay_in_support_and_clamp_outside():
 def test_to_value_of_logits_is_expectation_over_centres():
     hl = HLGauss(0.0, 4.0, num_bins=4)
     logits = torch.log(torch.tensor([[0.1, 0.2, 0.3, 0.4]]))
-    assert hl.to_value(logits).item() == pytest.approx(0.1 * 0.5 + 0.2 * 1.5 + 0.3 * 2.5 + 0.4 * 3.5, rel=1e-5)
+    assert hl.to_value(logits).item() == pytest.approx(
+        0.1 * 0.5 + 0.2 * 1.5 + 0.3 * 2.5 + 0.4 * 3.5, rel=1e-5
+    )
 
 
-@pytest.mark.parametrize("args", [(1.0, 1.0), (2.0, 1.0), (0.0, math.inf), (0.0, 1.0, 1), (0.0, 1.0, 10, 0.0)])
+@pytest.mark.parametrize(
+    "args", [(1.0, 1.0), (2.0, 1.0), (0.0, math.inf), (0.0, 1.0, 1), (0.0, 1.0, 10, 0.0)]
+)
 def test_bad_support_is_rejected(args):
     with pytest.raises(DeasError):
         HLGauss(*args)

@@ -3,14 +3,13 @@ import itertools
 import numpy as np
 import pytest
 import torch
+from _problems import dual_discounted
 
 from deas_vla import DeasError
 from deas_vla.data.chunks import ChunkIndex
 from deas_vla.data.episodes import Rollouts
 from deas_vla.data.rewards import label_rewards
 from deas_vla.support import data_centric_support, universal_support
-
-from _problems import dual_discounted
 
 
 def _rollouts(lengths, success_last, reward=None, **kw) -> Rollouts:
@@ -19,16 +18,35 @@ def _rollouts(lengths, success_last, reward=None, **kw) -> Rollouts:
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
     success = np.zeros(t, dtype=bool)
     success[(starts + lengths - 1)[np.asarray(success_last)]] = True
-    return Rollouts(source="<test>", format="memory", action=np.arange(t, dtype=np.float32)[:, None],
-                    state=np.arange(t, dtype=np.float32)[:, None], episode_index=np.arange(len(lengths)),
-                    episode_starts=starts, episode_lengths=lengths, success=kw.pop("success", success),
-                    reward=reward, **kw)
+    return Rollouts(
+        source="<test>",
+        format="memory",
+        action=np.arange(t, dtype=np.float32)[:, None],
+        state=np.arange(t, dtype=np.float32)[:, None],
+        episode_index=np.arange(len(lengths)),
+        episode_starts=starts,
+        episode_lengths=lengths,
+        success=kw.pop("success", success),
+        reward=reward,
+        **kw,
+    )
 
 
 def _index(r, labels, h, g1=0.9, g2=0.99):
     t = torch.from_numpy
-    return ChunkIndex(t(r.state), t(r.state), t(r.action), labels.reward, r.episode_starts, r.episode_lengths,
-                      labels.terminal, np.arange(r.num_episodes), h, g1, g2)
+    return ChunkIndex(
+        t(r.state),
+        t(r.state),
+        t(r.action),
+        labels.reward,
+        r.episode_starts,
+        r.episode_lengths,
+        labels.terminal,
+        np.arange(r.num_episodes),
+        h,
+        g1,
+        g2,
+    )
 
 
 def test_success_cost_is_default_for_sparse_success_and_terminal_on_success():
@@ -141,9 +159,9 @@ def _chain_fixed_point(mode: str, g1: float, g2: float, n_states: int = 12, h: i
         success_last.append(reaches)
         dist0.append((d, k))
     r = _rollouts(lengths, success_last)
-    dist = np.concatenate([
-        [max(d - min(step, k), 0) for step in range(n)] for (d, k), n in zip(dist0, lengths, strict=True)
-    ]).astype(np.float32)
+    dist = np.concatenate(
+        [[max(d - min(step, k), 0) for step in range(n)] for (d, k), n in zip(dist0, lengths, strict=True)]
+    ).astype(np.float32)
     r.state = dist[:, None]
     lab = label_rewards(r, mode)
     idx = _index(r, lab, h, g1, g2)
@@ -162,7 +180,9 @@ def _chain_fixed_point(mode: str, g1: float, g2: float, n_states: int = 12, h: i
     q = (ret + disc * v[nxt]).reshape(n_states, h + 1)
     go_straight = q[:, -1]
     ks = torch.arange(h + 1)
-    stop_short = torch.stack([q[d - 1, ks < d].max() if d > 1 else torch.tensor(-1e9) for d in range(1, n_states + 1)])
+    stop_short = torch.stack(
+        [q[d - 1, ks < d].max() if d > 1 else torch.tensor(-1e9) for d in range(1, n_states + 1)]
+    )
     return go_straight, stop_short
 
 

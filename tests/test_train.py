@@ -1,7 +1,6 @@
 """Critic training end to end: closed-form values, resume after a kill, outputs and flag errors."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -11,17 +10,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _problems import countdown_rollouts, dual_discounted
 from safetensors.torch import load_file
 
 from deas_vla import Critic
 from deas_vla.train import TrainConfig, prepare_data, train_critic
 
-from _problems import countdown_rollouts, dual_discounted
-
 TESTS = Path(__file__).parent
 H = 8
-SMALL = dict(horizon=H, batch_size=256, q_hidden=(64, 64), v_hidden=(64, 64), lr=3e-3, target_update=0.02,
-             progress=False, log_every=50)
+SMALL = dict(
+    horizon=H,
+    batch_size=256,
+    q_hidden=(64, 64),
+    v_hidden=(64, 64),
+    lr=3e-3,
+    target_update=0.02,
+    progress=False,
+    log_every=50,
+)
 
 
 def test_critic_learns_closed_form_chunk_values(tmp_path):
@@ -30,8 +36,9 @@ def test_critic_learns_closed_form_chunk_values(tmp_path):
     the support width (24.4)."""
     torch.manual_seed(0)
     r = countdown_rollouts(num_episodes=40, max_len=40)
-    cfg = TrainConfig(output=str(tmp_path / "run"), steps=800, val_fraction=0.0, save_every=10**6,
-                      eval_every=10**6, **SMALL)
+    cfg = TrainConfig(
+        output=str(tmp_path / "run"), steps=800, val_fraction=0.0, save_every=10**6, eval_every=10**6, **SMALL
+    )
     critic = Critic.from_pretrained(train_critic(cfg, r))
     b = prepare_data(cfg, r).train.gather(torch.arange(866))
     true = torch.tensor([dual_discounted(-np.ones(int(n)), H, 0.9, 0.99) for n in b.proprio[:, 0]])
@@ -94,18 +101,33 @@ def test_outputs_diagnostics_and_resume_guard(tmp_path, capsys):
     cfg = TrainConfig(output=str(out), steps=40, save_every=20, eval_every=20, val_fraction=0.3, **SMALL)
     train_critic(cfg, r)
     names = {p.name for p in out.iterdir()}
-    assert {"config.json", "model.safetensors", "train_config.json", "eval.json", "metrics.jsonl",
-            "diagnostics.png", "checkpoints", "tensorboard"} <= names
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "eval.json",
+        "metrics.jsonl",
+        "diagnostics.png",
+        "checkpoints",
+        "tensorboard",
+    } <= names
     assert any((out / "tensorboard").iterdir())
     ev = json.loads((out / "eval.json").read_text())
     assert ev["episodes"] == 9 and "mae" in ev["q_calibration"]
-    assert ev["v_start_auroc"] != ev["v_start_auroc"]  # every countdown episode succeeds: AUROC undefined (NaN)
+    assert (
+        ev["v_start_auroc"] != ev["v_start_auroc"]
+    )  # every countdown episode succeeds: AUROC undefined (NaN)
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     keys = set().union(*rows)
     assert {"loss/q", "loss/v", "value/q", "value/v", "value/bellman_target", "heldout/v_start_auroc"} <= keys
     ckpt = out / "checkpoints" / "step-00000040"
-    assert sorted(p.name for p in ckpt.iterdir()) == ["model.safetensors", "optimizer.safetensors",
-                                                       "rng.safetensors", "state.json", "target.safetensors"]
+    assert sorted(p.name for p in ckpt.iterdir()) == [
+        "model.safetensors",
+        "optimizer.safetensors",
+        "rng.safetensors",
+        "state.json",
+        "target.safetensors",
+    ]
     assert not list(out.rglob("*.pt")) and not list(out.rglob("*.bin")) and not list(out.rglob("*.pkl"))
     from deas_vla.errors import DeasError
 
@@ -118,9 +140,13 @@ def test_outputs_diagnostics_and_resume_guard(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "flag,value,message",
-    [("--gamma1", "1.5", "--gamma1 must be in (0, 1]"), ("--expectile", "1", "--expectile must be in (0, 1)"),
-     ("--steps", "0", "--steps must be >= 1"), ("--horizon", "0", "--horizon must be >= 1"),
-     ("--val-fraction", "1", "--val-fraction must be in [0, 1)")],
+    [
+        ("--gamma1", "1.5", "--gamma1 must be in (0, 1]"),
+        ("--expectile", "1", "--expectile must be in (0, 1)"),
+        ("--steps", "0", "--steps must be >= 1"),
+        ("--horizon", "0", "--horizon must be >= 1"),
+        ("--val-fraction", "1", "--val-fraction must be in [0, 1)"),
+    ],
 )
 def test_out_of_range_flags_are_one_line_errors(tmp_path, capsys, flag, value, message):
     from deas_vla.cli import main
@@ -137,8 +163,20 @@ def test_cli_help_lists_every_hyperparameter(capsys):
     with pytest.raises(SystemExit):
         main(["train-critic", "--help"])
     text = capsys.readouterr().out
-    for flag in ("--horizon", "--gamma1", "--gamma2", "--expectile", "--steps", "--batch-size", "--lr", "--q-hidden",
-                 "--v-hidden", "--support", "--reward", "--resume", "--embeddings", "--embedding-key"):
+    for flag in (
+        "--horizon",
+        "--gamma1",
+        "--gamma2",
+        "--expectile",
+        "--steps",
+        "--batch-size",
+        "--lr",
+        "--q-hidden",
+        "--v-hidden",
+        "--support",
+        "--reward",
+        "--resume",
+        "--embeddings",
+        "--embedding-key",
+    ):
         assert flag in text
-
-
