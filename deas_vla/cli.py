@@ -15,7 +15,9 @@ from deas_vla.errors import DeasError
 
 # (module path) of each subcommand, in the order `deas-vla --help` lists them.
 _COMMANDS = [
+    "deas_vla.data.synthetic",
     "deas_vla.data.inspect",
+    "deas_vla.embeddings.cache",
     "deas_vla.train",
 ]
 
