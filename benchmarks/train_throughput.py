@@ -13,6 +13,7 @@ Run: ``.venv/bin/python benchmarks/train_throughput.py [--episodes 40 --frames 2
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
 from pathlib import Path
@@ -104,13 +105,12 @@ def end_to_end(steps: int, batch_size: int, emb_dim: int) -> tuple[float, float]
                  episode_starts=np.arange(0, t, length), episode_lengths=np.full(n_ep, length),
                  success=succ, embedding=rng.normal(size=(t, emb_dim)).astype(np.float32))
     with tempfile.TemporaryDirectory() as tmp:
+        # throughput is logged per window: the second window of steps // 2 excludes the warm-up
         cfg = TrainConfig(output=tmp, steps=steps, batch_size=batch_size, horizon=H, embedding_key="emb",
-                          save_every=10**9, eval_every=10**9, log_every=steps, progress=False, val_fraction=0.0)
+                          save_every=10**9, eval_every=10**9, log_every=steps // 2, progress=False, val_fraction=0.0)
         train_critic(cfg, r)
-        import json
-
         rows = [json.loads(x) for x in (Path(tmp) / "metrics.jsonl").read_text().splitlines()]
-        ours = rows[-1]["samples_per_s"]
+        ours = [r["samples_per_s"] for r in rows if "samples_per_s" in r][-1]
     # the same critic and optimiser on one batch of pre-made tensors: no data pipeline at all
     torch.manual_seed(0)
     critic = Critic(CriticConfig(embedding_dim=emb_dim, proprio_dim=P, action_dim=A, horizon=H, v_min=-60, v_max=0))
@@ -121,15 +121,15 @@ def end_to_end(steps: int, batch_size: int, emb_dim: int) -> tuple[float, float]
     b = ChunkBatch(torch.randn(batch_size, emb_dim), torch.randn(batch_size, P), torch.randn(batch_size, H, A),
                    torch.randn(batch_size), torch.full((batch_size,), 0.85), torch.randn(batch_size, emb_dim),
                    torch.randn(batch_size, P))
-    for i in range(steps + 5):
-        if i == 5:
+    for i in range(steps):
+        if i == steps // 2:
             t0 = time.perf_counter()
         loss, _ = learner(b)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
         learner.update_target(0.005)
-    pure = steps * batch_size / (time.perf_counter() - t0)
+    pure = (steps - steps // 2) * batch_size / (time.perf_counter() - t0)
     return ours, pure
 
 

@@ -478,7 +478,9 @@ def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
         bar.update(1)
         if step % cfg.log_every == 0 or step == cfg.steps:
             scalars = {k: float(v) for k, v in stats.items()}
-            scalars["samples_per_s"] = n_samples * accelerator.num_processes / (time.perf_counter() - t0)
+            now = time.perf_counter()  # throughput over the last logging window
+            scalars["samples_per_s"] = n_samples * accelerator.num_processes / (now - t0)
+            t0, n_samples = now, 0
             bar.set_postfix(q=f"{scalars['loss/q']:.3f}", v=f"{scalars['loss/v']:.3f}")
             if accelerator.is_main_process:
                 _log_scalars(writer, metrics_path, step, scalars)
