@@ -1,0 +1,309 @@
+"""Value-guided sampling: draw ``N`` candidate chunks from a policy, score them with the critic, act.
+
+``ValueGuidedSampler(policy, critic, n=10)`` wraps a LeRobot ``PreTrainedPolicy``, a GR00T-style
+policy, a callable ``f(obs, n) -> (N, H, A)`` or a :class:`~deas_vla.adapters.base.PolicyAdapter`.
+For each observation it draws ``n`` chunks, scores their first ``H`` steps (the critic's horizon)
+with ``Q = min over heads of E[Z]`` and picks one:
+
+* ``selection="greedy"``: the argmax of Q;
+* ``selection="softmax"``: a sample from ``softmax(Q / temperature)`` with exactly the temperature
+  given (DEAS's official code silently used 1.0).
+
+The critic sees the embedding it was trained on: ``critic.config.embedding_fingerprint`` says where
+it came from (a dataset column, the policy's own backbone, or an encoder passed as ``encoder=``),
+and any mismatch is refused with both fingerprints in the message.
+
+Control loops: ``select_action(obs)`` / ``reset()`` behave like a LeRobot policy's (a queue of
+``execute_steps`` actions of the chosen chunk, a new decision when it runs out);
+``get_action(obs)`` answers like a GR00T policy (``{"action.<part>": (T, d)}``). LeRobot policies
+are wrapped with their own pre/post processors, so a LeRobot loop calls ``select_action`` on the
+raw observation and uses the result as the environment action (no separate postprocessor).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+
+from deas_vla.adapters.base import PolicyAdapter, as_adapter, canonical
+from deas_vla.critic import Critic
+from deas_vla.errors import DeasError
+
+SELECTIONS = ("greedy", "softmax")
+
+
+@dataclass
+class SampleResult:
+    """One decision for a batch of ``B`` observations.
+
+    ``chunk`` ``(B, H, A)``: the chosen chunks (first ``H`` steps, the critic's horizon);
+    ``candidates`` ``(B, N, H, A)``: every candidate, as scored; ``scores`` ``(B, N)``: their Q;
+    ``index`` ``(B,)`` long: the chosen candidate of each observation.
+    """
+
+    chunk: torch.Tensor
+    candidates: torch.Tensor
+    scores: torch.Tensor
+    index: torch.Tensor
+
+
+def _fingerprint_of(encoder: Any) -> Any:
+    fp = getattr(encoder, "fingerprint", None)
+    return fp() if callable(fp) else fp
+
+
+def _mismatch(expected: dict[str, Any], actual: Any) -> str | None:
+    """What differs between two embedding fingerprints (``None`` when they describe the same features).
+
+    Uses the embeddings package's rule (where a model folder lies is not compared).
+    """
+    if not isinstance(actual, dict):
+        return f"fingerprint is {actual!r}, not a dict"
+    from deas_vla.embeddings.base import fingerprint_mismatch
+
+    return fingerprint_mismatch(expected, actual)
+
+
+class ValueGuidedSampler:
+    """Best-of-``n`` (or softmax-of-``n``) action chunks under a DEAS critic.
+
+    Args:
+        policy: a LeRobot ``PreTrainedPolicy``, a GR00T-style policy, a callable or an adapter.
+        critic: the trained :class:`~deas_vla.critic.Critic`.
+        n: candidates per observation (>= 1).
+        selection: ``"greedy"`` or ``"softmax"``.
+        temperature: softmax temperature (> 0; used as given).
+        execute_steps: actions of the chosen chunk that ``select_action`` / ``get_action`` execute
+            before deciding again; default ``min(H, policy's own n_action_steps)``; at most ``H``.
+        generator: a ``torch.Generator`` or an int seed; candidates and choices are reproducible
+            from it. ``None`` uses torch's global RNG.
+        encoder: the embedding encoder the critic was trained with, when its fingerprint's source is
+            neither ``"column"`` nor ``"policy"`` (an object with ``.fingerprint`` and
+            ``.encode_observation(obs) -> (B, D)``).
+        **adapter_kwargs: passed to :func:`~deas_vla.adapters.base.as_adapter` (LeRobot:
+            ``preprocessor=``, ``postprocessor=``; GR00T: ``action_keys=``, ``state_keys=``).
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        critic: Critic,
+        n: int = 10,
+        selection: str = "greedy",
+        temperature: float = 1.0,
+        execute_steps: int | None = None,
+        generator: torch.Generator | int | None = None,
+        encoder: Any = None,
+        **adapter_kwargs: Any,
+    ) -> None:
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise DeasError(f"n must be an integer >= 1 (candidates per observation), got {n!r}")
+        if selection not in SELECTIONS:
+            raise DeasError(f"selection must be one of {list(SELECTIONS)}, got {selection!r}")
+        temperature = float(temperature)
+        if selection == "softmax" and not (temperature > 0 and temperature < float("inf")):
+            raise DeasError(f"softmax selection needs a finite temperature > 0, got {temperature}")
+        if not isinstance(critic, Critic):
+            raise DeasError(f"critic must be a deas_vla.Critic, got {type(critic).__name__}")
+        self.critic = critic.eval()
+        self.adapter: PolicyAdapter = as_adapter(policy, **adapter_kwargs)
+        self.n, self.selection, self.temperature = n, selection, temperature
+        self.horizon = critic.config.horizon
+        self._check_policy_shape(self.adapter.action_dim, self.adapter.chunk_size)
+        own = self.adapter.default_execute_steps
+        default_steps = min(self.horizon, own) if own else self.horizon
+        self.execute_steps = default_steps if execute_steps is None else execute_steps
+        if (
+            isinstance(self.execute_steps, bool)
+            or not isinstance(self.execute_steps, int)
+            or not (1 <= self.execute_steps <= self.horizon)
+        ):
+            raise DeasError(
+                f"execute_steps must be an integer in [1, {self.horizon}] (the critic's horizon H), got {execute_steps!r}"
+            )
+        if isinstance(generator, int) and not isinstance(generator, bool):
+            generator = torch.Generator().manual_seed(generator)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise DeasError(
+                f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
+            )
+        self.generator: torch.Generator | None = generator
+        self._embedding_mode, self._embedding_arg = self._resolve_embedding(encoder)
+        self._queue: deque[torch.Tensor] = deque()
+        self._warned_identical = False
+        self.last_result: SampleResult | None = None
+
+    # ---- checks -------------------------------------------------------------------------------
+    def _check_policy_shape(self, action_dim: int | None, chunk_size: int | None) -> None:
+        cfg = self.critic.config
+        if action_dim is not None and action_dim != cfg.action_dim:
+            raise DeasError(
+                f"{self.adapter.name} has action dim {action_dim} but the critic was trained on action dim "
+                f"{cfg.action_dim}"
+            )
+        if chunk_size is not None and chunk_size < cfg.horizon:
+            raise DeasError(
+                f"{self.adapter.name} gives chunks of {chunk_size} steps, shorter than the critic's horizon H = "
+                f"{cfg.horizon}: retrain the critic with horizon <= {chunk_size}"
+            )
+
+    def _resolve_embedding(self, encoder: Any) -> tuple[str, Any]:
+        cfg = self.critic.config
+        fp = cfg.embedding_fingerprint
+        if cfg.embedding_dim == 0:
+            if encoder is not None:
+                raise DeasError(
+                    "the critic takes no embedding (embedding_dim = 0), so encoder= would be ignored"
+                )
+            return "none", None
+        if fp is None:
+            raise DeasError(
+                f"the critic reads a {cfg.embedding_dim}-dim embedding but its config records no "
+                "embedding_fingerprint, so the sampler cannot check what to feed it; set "
+                "critic.config.embedding_fingerprint (e.g. {'source': 'column', 'key': <column>, 'dim': "
+                f"{cfg.embedding_dim}}})"
+            )
+        if fp.get("dim") != cfg.embedding_dim:
+            raise DeasError(
+                f"critic config is inconsistent: embedding_dim = {cfg.embedding_dim} but its fingerprint says {canonical(fp)}"
+            )
+        if encoder is not None:
+            efp = _fingerprint_of(encoder)
+            diff = _mismatch(fp, efp)
+            if diff:
+                raise DeasError(
+                    f"embedding mismatch ({diff}): the critic was trained on {canonical(fp)} but the encoder "
+                    f"given produces {canonical(efp)}"
+                )
+            if not callable(getattr(encoder, "encode_observation", None)):
+                raise DeasError(f"encoder {type(encoder).__name__} has no encode_observation(obs) method")
+            return "encoder", encoder
+        source = fp.get("source")
+        if source == "column":
+            key = fp.get("key")
+            if not key:
+                raise DeasError(f"critic fingerprint {canonical(fp)} has source 'column' but names no 'key'")
+            return "column", key
+        if source == "policy":
+            afp = self.adapter.embedding_fingerprint()
+            if afp is None:
+                raise DeasError(
+                    f"embedding mismatch: the critic was trained on the policy embedding {canonical(fp)} but "
+                    f"{self.adapter.name} has no backbone embedding"
+                )
+            diff = _mismatch(fp, afp)
+            if diff:
+                raise DeasError(
+                    f"embedding mismatch ({diff}): the critic was trained on {canonical(fp)} but "
+                    f"{self.adapter.name} produces {canonical(afp)}"
+                )
+            return "policy", None
+        raise DeasError(
+            f"the critic was trained on the embedding {canonical(fp)}: pass encoder= with that fingerprint "
+            "(e.g. deas_vla.embeddings.encoder_from_fingerprint(critic.config.embedding_fingerprint))"
+        )
+
+    # ---- one decision -------------------------------------------------------------------------
+    def _embedding(self, obs: Any, batch: int) -> torch.Tensor:
+        mode, arg = self._embedding_mode, self._embedding_arg
+        if mode == "column":
+            if not hasattr(obs, "keys") or arg not in obs:
+                have = sorted(map(str, obs)) if hasattr(obs, "keys") else type(obs).__name__
+                raise DeasError(
+                    f"observation has no key {arg!r}, the embedding column the critic was trained on; it has {have}"
+                )
+            emb = torch.as_tensor(obs[arg]).float()
+            emb = emb.reshape(1, -1) if emb.ndim == 1 else emb.flatten(1)
+        else:  # encoder
+            emb = torch.as_tensor(arg.encode_observation(obs)).float()
+        dim = self.critic.config.embedding_dim
+        if emb.ndim != 2 or emb.shape != (batch, dim):
+            raise DeasError(f"embedding has shape {tuple(emb.shape)}, the critic expects ({batch}, {dim})")
+        return emb
+
+    def _proprio(self, obs: Any, batch: int) -> torch.Tensor:
+        cfg = self.critic.config
+        if cfg.proprio_dim == 0:
+            return torch.zeros(batch, 0)
+        p = self.adapter.proprio(obs, cfg.state_key)
+        if p.shape != (batch, cfg.proprio_dim):
+            raise DeasError(
+                f"proprioception {cfg.state_key!r} has shape {tuple(p.shape)}, the critic expects ({batch}, {cfg.proprio_dim})"
+            )
+        return p
+
+    def _select(self, scores: torch.Tensor) -> torch.Tensor:
+        if self.selection == "greedy":
+            return scores.argmax(dim=1)
+        device = self.generator.device if self.generator is not None else scores.device
+        probs = torch.softmax(scores.to(device, torch.float64) / self.temperature, dim=1)
+        return torch.multinomial(probs, 1, generator=self.generator).squeeze(1)
+
+    @torch.no_grad()
+    def sample(self, obs: Any) -> SampleResult:
+        """Draw ``n`` candidates for each observation of the batch, score them and choose."""
+        if self._embedding_mode == "policy":
+            chunks, emb = self.adapter.sample_and_embed(obs, self.n, self.generator)
+        else:
+            chunks, emb = self.adapter.sample_chunks(obs, self.n, self.generator), None
+        if not torch.is_tensor(chunks) or chunks.ndim != 4 or chunks.shape[1] != self.n:
+            shape = tuple(chunks.shape) if hasattr(chunks, "shape") else type(chunks).__name__
+            raise DeasError(
+                f"{self.adapter.name} returned candidates of shape {shape}, expected (B, {self.n}, H, A)"
+            )
+        self._check_policy_shape(int(chunks.shape[3]), int(chunks.shape[2]))
+        b = int(chunks.shape[0])
+        candidates = chunks[:, :, : self.horizon].float()
+        if emb is None:
+            emb = self._embedding(obs, b) if self._embedding_mode != "none" else torch.zeros(b, 0)
+        elif emb.shape != (b, self.critic.config.embedding_dim):
+            raise DeasError(
+                f"{self.adapter.name} embedding has shape {tuple(emb.shape)}, the critic expects "
+                f"({b}, {self.critic.config.embedding_dim})"
+            )
+        proprio = self._proprio(obs, b)
+        if self.n > 1 and not self._warned_identical:
+            spread = (candidates - candidates[:, :1]).abs().amax()
+            if spread <= 1e-6 * max(1.0, float(candidates.abs().amax())):
+                self._warned_identical = True
+                warnings.warn(
+                    f"{self.adapter.name} returned identical candidates for all n = {self.n}: value guidance is a "
+                    "no-op (is the policy deterministic at inference?)",
+                    RuntimeWarning,
+                    stacklevel=2,
+                )
+        scores = self.critic.score(emb, proprio, candidates).float()
+        index = self._select(scores).to(candidates.device)
+        chunk = candidates[torch.arange(b, device=candidates.device), index]
+        return SampleResult(chunk=chunk, candidates=candidates, scores=scores, index=index)
+
+    # ---- control-loop interfaces ----------------------------------------------------------------
+    @torch.no_grad()
+    def select_action(self, obs: Any) -> torch.Tensor:
+        """The next action ``(B, A)``, LeRobot-style: decide when the queue is empty, then pop."""
+        self.adapter.observe(obs)
+        if not self._queue:
+            self.last_result = self.sample(obs)
+            self._queue.extend(self.last_result.chunk[:, : self.execute_steps].transpose(0, 1))
+        return self._queue.popleft()
+
+    @torch.no_grad()
+    def get_action(self, obs: Any) -> dict[str, Any]:
+        """GR00T-style: a fresh decision, ``execute_steps`` actions split into ``{"action.<part>": ...}``."""
+        to_parts = getattr(self.adapter, "split_actions", None)
+        if to_parts is None:
+            raise DeasError(
+                f"get_action is for GR00T-style policies; {self.adapter.name} is driven with select_action"
+            )
+        self.adapter.observe(obs)
+        self.last_result = self.sample(obs)
+        return to_parts(self.last_result.chunk[:, : self.execute_steps], obs)
+
+    def reset(self) -> None:
+        """Start a new episode: drop queued actions and the adapter's observation history."""
+        self._queue.clear()
+        self.adapter.reset()
