@@ -111,8 +111,10 @@ class EnsembleMLP(nn.Module):
         h = None
         offset = 0
         for x, d in zip(parts, self.in_dims, strict=True):
-            if d:
-                term = torch.einsum("bkd,edh->ebkh", x, w0[:, offset : offset + d])
+            if d:  # (B*K, d) @ (E, d, h): one matmul per part, no copy of the weight slice
+                term = torch.matmul(x.reshape(-1, d), w0[:, offset : offset + d]).view(
+                    w0.shape[0], *x.shape[:2], -1
+                )
                 h = term if h is None else h + term
             offset += d
         e, b = w0.shape[0], parts[0].shape[0]
@@ -121,8 +123,7 @@ class EnsembleMLP(nn.Module):
             h = w0.new_zeros(e, b, n, w0.shape[-1])
         h = h.expand(e, b, n, h.shape[-1]).reshape(e, b * n, -1) + self.biases[0]
         for i in range(len(self.ln_weights)):
-            h = F.layer_norm(h, h.shape[-1:]) * self.ln_weights[i] + self.ln_biases[i]
-            h = F.gelu(h)
+            h = F.gelu(torch.addcmul(self.ln_biases[i], F.layer_norm(h, h.shape[-1:]), self.ln_weights[i]))
             h = torch.baddbmm(self.biases[i + 1], h, self.weights[i + 1])
         return h.reshape(e, b, n, -1)
 
