@@ -33,6 +33,7 @@ from deas_vla.data.load import (
     DEFAULT_REWARD_KEY,
     DEFAULT_STATE_KEY,
     DEFAULT_SUCCESS_KEY,
+    FLAGS,
     check_finite,
     split_keys,
 )
@@ -45,14 +46,6 @@ if TYPE_CHECKING:
 
 DEFAULT_STATE_OBS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 _LAYOUT = "data/demo_<i>/{actions, obs/*, rewards, dones}"
-_FLAGS = {
-    "action": "--action-key",
-    "state": "--state-key",
-    "embedding": "--embedding-key",
-    "reward": "--reward-key",
-    "success": "--success-key",
-    "done": "--done-key",
-}
 
 
 def read_hdf5(path: Path, spec: KeySpec) -> Rollouts:
@@ -127,7 +120,7 @@ def _resolve(name: str, role: str, available: dict, path: Path, demo: str) -> st
         if candidate in available:
             return candidate
     raise DeasError(
-        f"{path}: no key '{name}' ({_FLAGS.get(role, '--extra-key')}) in data/{demo}; "
+        f"{path}: no key '{name}' ({FLAGS[role]}) in data/{demo}; "
         f"available keys: {', '.join(sorted(available))}"
     )
 

@@ -32,21 +32,12 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from deas_vla.data.episodes import Rollouts
-from deas_vla.data.load import check_finite, read_info, split_keys
+from deas_vla.data.load import FLAGS, check_finite, read_info, split_keys
 from deas_vla.errors import DeasError
 
 if TYPE_CHECKING:
     from deas_vla.data.load import KeySpec
 
-FLAGS = {
-    "action": "--action-key",
-    "state": "--state-key",
-    "embedding": "--embedding-key",
-    "reward": "--reward-key",
-    "success": "--success-key",
-    "done": "--done-key",
-    "extra": "--extra-key",
-}
 _MATRIX_ROLES = ("action", "state", "embedding")
 _SCALAR_ROLES = ("reward", "success", "done")
 _MODALITY_DEFAULT_COLUMN = {"state": "observation.state", "action": "action"}

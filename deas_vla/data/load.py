@@ -50,6 +50,17 @@ ACCEPTED_FORMATS = (
 )
 HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
 
+# The CLI flag that sets each role's key, for error messages.
+FLAGS = {
+    "action": "--action-key",
+    "state": "--state-key",
+    "embedding": "--embedding-key",
+    "reward": "--reward-key",
+    "success": "--success-key",
+    "done": "--done-key",
+    "extra": "--extra-key",
+}
+
 
 @dataclass(frozen=True)
 class KeySpec:
