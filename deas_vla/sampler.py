@@ -202,10 +202,16 @@ class ValueGuidedSampler:
                     f"{self.adapter.name} produces {canonical(afp)}"
                 )
             return "policy", None
-        raise DeasError(
-            f"the critic was trained on the embedding {canonical(fp)}: pass encoder= with that fingerprint "
-            "(e.g. deas_vla.embeddings.encoder_from_fingerprint(critic.config.embedding_fingerprint))"
-        )
+        # a state encoder, or an HF encoder whose weights are on this machine: rebuild it from the record
+        from deas_vla.embeddings.base import encoder_from_fingerprint
+
+        try:
+            return "encoder", encoder_from_fingerprint(fp)
+        except (DeasError, KeyError) as exc:
+            raise DeasError(
+                f"the critic was trained on the embedding {canonical(fp)}, which could not be rebuilt here ({exc}); "
+                "pass encoder= with that fingerprint"
+            ) from exc
 
     # ---- one decision -------------------------------------------------------------------------
     def _embedding(self, obs: Any, batch: int) -> torch.Tensor:

@@ -332,3 +332,14 @@ def test_core_imports_stay_light():
         "assert not heavy, heavy\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_state_encoder_is_rebuilt_from_the_critic_fingerprint():
+    from deas_vla.embeddings.state import StateEncoder
+
+    fp = StateEncoder(["observation.environment_state"], [3]).fingerprint
+    critic = make_critic(embedding_dim=3, fingerprint=fp)
+    obs = dict(obs_batch(2), **{"observation.environment_state": torch.randn(2, 3)})
+    res = ValueGuidedSampler(noisy_policy(), critic, n=4, generator=0).sample(obs)
+    expected = critic.score(obs["observation.environment_state"], obs["observation.state"], res.candidates)
+    torch.testing.assert_close(res.scores, expected)
