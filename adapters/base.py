@@ -68,23 +68,34 @@ class PolicyAdapter(ABC):
         return None
 
     def proprio(self, obs: Any, key: str) -> torch.Tensor:
-        """The robot state the critic reads: ``obs[key]`` as ``(B, P)`` (last step of a time axis)."""
+        """The robot state the critic reads: ``obs[key]`` as ``(B, P)`` (last step of a time axis).
+
+        ``key`` may list several comma-separated keys (as ``--state-key`` does at training); their
+        values are concatenated in that order. ``key == ""`` reads no state: ``(B, 0)``.
+        """
         if not isinstance(obs, Mapping):
             raise DeasError(
                 f"{self.name}: observation is a {type(obs).__name__}, expected a dict holding {key!r}"
             )
-        if key not in obs:
+        keys = [k.strip() for k in key.split(",") if k.strip()]
+        missing = [k for k in keys if k not in obs]
+        if missing:
             raise DeasError(
-                f"observation has no key {key!r} (the critic's state_key); it has {sorted(map(str, obs))}"
+                f"observation has no key(s) {missing} (the critic's state_key {key!r}); it has {sorted(map(str, obs))}"
             )
-        x = torch.as_tensor(obs[key]).float()
-        if x.ndim == 1:
-            x = x.unsqueeze(0)
-        elif x.ndim == 3:
-            x = x[:, -1]
-        if x.ndim != 2:
-            raise DeasError(f"observation {key!r} has shape {tuple(x.shape)}, expected (B, P) or (B, T, P)")
-        return x
+        parts = []
+        for k in keys:
+            x = torch.as_tensor(obs[k]).float()
+            if x.ndim == 1:
+                x = x.unsqueeze(0)
+            elif x.ndim == 3:
+                x = x[:, -1]
+            if x.ndim != 2:
+                raise DeasError(f"observation {k!r} has shape {tuple(x.shape)}, expected (B, P) or (B, T, P)")
+            parts.append(x)
+        if not parts:
+            return torch.zeros(1, 0)
+        return torch.cat(parts, dim=-1)
 
     def observe(self, obs: Any) -> None:  # noqa: B027 - optional hook, most adapters keep no history
         """Called by ``ValueGuidedSampler.select_action`` on every control step (history keeping)."""
@@ -114,7 +125,10 @@ def seeded_global_rng(
     device = torch.device(device) if device is not None else torch.device("cpu")
     devices = [device] if device.type == "cuda" else []
     with torch.random.fork_rng(devices=devices):
-        torch.manual_seed(seed)
+        torch.default_generator.manual_seed(seed)  # not torch.manual_seed: it would reseed every GPU
+        if devices:
+            with torch.cuda.device(device):
+                torch.cuda.manual_seed(seed)
         yield
 
 

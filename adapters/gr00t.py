@@ -153,7 +153,8 @@ class Gr00tAdapter(PolicyAdapter):
         return out, 1, False
 
     def proprio(self, obs: Any, key: str) -> torch.Tensor:
-        if isinstance(obs, Mapping) and key in obs:
+        keys = [k.strip() for k in key.split(",") if k.strip()]
+        if isinstance(obs, Mapping) and keys and all(k in obs for k in keys):
             return super().proprio(obs, key)
         batch, _, _ = self._batched(obs)
         keys = self.state_keys or sorted(k for k in batch if k.startswith("state."))

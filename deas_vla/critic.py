@@ -160,15 +160,23 @@ class Critic(nn.Module):
                 f"{name} statistics have shape {tuple(mean.shape)}, expected {tuple(buf_mean.shape)}"
             )
         buf_mean.copy_(mean)
-        buf_std.copy_(std.clamp_min(1e-6))
+        # a column constant in training (a fixed gripper, padding) must not amplify noise by 1e6
+        constant = std < 1e-3 * mean.abs().clamp_min(1.0)
+        buf_std.copy_(torch.where(constant, torch.ones_like(std), std))
 
     def _state_parts(
-        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None
+        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None, batch: int | None = None
     ) -> list[torch.Tensor]:
         c = self.config
         dev = self.embedding_mean.device
-        given = [x for x in (embedding, proprio) if x is not None]
-        b = given[0].shape[0] if given else 1
+        sizes = {
+            name: x.shape[0] for name, x in (("embedding", embedding), ("proprio", proprio)) if x is not None
+        }
+        if batch is not None:
+            sizes["chunks"] = batch
+        if len(set(sizes.values())) > 1:
+            raise DeasError(f"critic inputs disagree on the batch size B: {sizes}")
+        b = next(iter(sizes.values()), 1)
         e = torch.zeros(b, 0, device=dev) if embedding is None else embedding.to(dev, torch.float32)
         p = torch.zeros(b, 0, device=dev) if proprio is None else proprio.to(dev, torch.float32)
         for x, dim, name in ((e, c.embedding_dim, "embedding"), (p, c.proprio_dim, "proprio")):
@@ -196,7 +204,8 @@ class Critic(nn.Module):
         net: EnsembleMLP | None = None,
     ) -> torch.Tensor:
         """``(B, De), (B, Dp), (B, N, H, A) -> (E, B, N, m)`` logits; ``net`` swaps in a target copy of ``q``."""
-        parts = [*self._state_parts(embedding, proprio), self._chunk_part(chunks)]
+        action = self._chunk_part(chunks)
+        parts = [*self._state_parts(embedding, proprio, batch=action.shape[0]), action]
         return (net or self.q)(parts)
 
     def v_logits(self, embedding: torch.Tensor | None, proprio: torch.Tensor | None) -> torch.Tensor:
@@ -248,10 +257,12 @@ class Critic(nn.Module):
             raise DeasError(f"{w_path}: unreadable safetensors file ({exc})") from exc
         expected = model.state_dict()
         missing = sorted(set(expected) - set(state))
+        unexpected = sorted(set(state) - set(expected))
         wrong = sorted(k for k in set(expected) & set(state) if expected[k].shape != state[k].shape)
-        if missing or wrong:
+        if missing or unexpected or wrong:
             raise DeasError(
-                f"{w_path}: does not match {cfg_path} (missing {missing[:5]}, wrong shape {wrong[:5]})"
+                f"{w_path}: does not match {cfg_path} (missing {missing[:5]}, unexpected {unexpected[:5]}, "
+                f"wrong shape {wrong[:5]})"
             )
         model.load_state_dict(state, strict=True)
         return model.to(device).eval()

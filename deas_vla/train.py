@@ -165,11 +165,20 @@ def _load_embedding(cfg: TrainConfig, rollouts) -> tuple[np.ndarray, dict[str, A
     return np.zeros((rollouts.num_frames, 0), dtype=np.float32), None
 
 
-def _mean_std(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-column mean and std of ``(T, D)``; identity for ``D == 0``."""
+def _mean_std(x: torch.Tensor, rows: torch.Tensor, block: int = 65536) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-column mean and std of ``x[rows]`` for ``x (T, D)``, in blocks of rows (``x`` may be a
+    memory-mapped cache: it is never copied whole). Identity for ``D == 0``."""
     if x.shape[1] == 0:
         return torch.zeros(0), torch.ones(0)
-    return x.mean(0), x.std(0, unbiased=False)
+    total = torch.zeros(x.shape[1], dtype=torch.float64)
+    squares = torch.zeros(x.shape[1], dtype=torch.float64)
+    for part in rows.split(block):
+        chunk = x[part].double()
+        total += chunk.sum(0)
+        squares += (chunk * chunk).sum(0)
+    mean = total / len(rows)
+    var = (squares / len(rows) - mean * mean).clamp_min(0.0)
+    return mean.float(), var.sqrt().float()
 
 
 def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> PreparedData:
@@ -197,10 +206,10 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
     labels = label_rewards(rollouts, cfg.reward, cfg.terminal, cfg.stage_key, cfg.num_stages)
     emb, fingerprint = _load_embedding(cfg, rollouts)
 
-    n_ep = rollouts.num_episodes
-    perm = np.random.default_rng(cfg.seed).permutation(n_ep)
-    n_val = int(round(cfg.val_fraction * n_ep)) if n_ep > 1 else 0
-    n_val = min(n_val, n_ep - 1)
+    nonempty = np.flatnonzero(rollouts.episode_lengths > 0)
+    n_ep = len(nonempty)
+    perm = nonempty[np.random.default_rng(cfg.seed).permutation(n_ep)]
+    n_val = min(int(round(cfg.val_fraction * n_ep)), n_ep - 1) if n_ep > 1 else 0
     val_eps, train_eps = np.sort(perm[:n_val]), np.sort(perm[n_val:])
 
     e_t, p_t, a_t = (
@@ -227,23 +236,22 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
 
     train_rows = torch.from_numpy(np.flatnonzero(np.isin(rollouts.episode_ids(), train_eps)))
     stats = {
-        name: _mean_std(x[train_rows]) for name, x in (("embedding", e_t), ("proprio", p_t), ("action", a_t))
+        name: _mean_std(x, train_rows) for name, x in (("embedding", e_t), ("proprio", p_t), ("action", a_t))
     }
 
     if cfg.v_min is not None:
         support = (float(cfg.v_min), float(cfg.v_max))
     elif cfg.support == "universal":
-        support = universal_support(
-            float(labels.reward.min()),
-            float(labels.reward.max()),
-            cfg.horizon,
-            cfg.gamma1,
-            cfg.gamma2,
-            longest,
-        )
+        # time-limited episodes bootstrap past their end: their values are infinite-horizon ones
+        horizon_bound = longest if labels.terminal.all() else None
+        r_min, r_max = float(labels.reward.min()), float(labels.reward.max())
+        support = universal_support(r_min, r_max, cfg.horizon, cfg.gamma1, cfg.gamma2, horizon_bound)
     else:
-        mc = train.monte_carlo_returns(torch.zeros(rollouts.num_frames))
-        support = data_centric_support(mc.numpy())
+        # tails of time-limited episodes: assume the last recorded reward goes on for ever
+        c1 = (1 - cfg.gamma1**cfg.horizon) / (1 - cfg.gamma1) if cfg.gamma1 < 1 else float(cfg.horizon)
+        g = cfg.gamma2**cfg.horizon
+        tail = torch.from_numpy(labels.reward.astype(np.float32)) * (c1 / (1 - g) if g < 1 else c1 * longest)
+        support = data_centric_support(train.monte_carlo_returns(tail).numpy())
     return PreparedData(
         train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support, longest
     )
@@ -361,6 +369,8 @@ def plot_diagnostics(ev: dict[str, Any], path: Path) -> Path | None:
 
 # ---- the loop -----------------------------------------------------------------------------------
 def _check_resume(cfg: TrainConfig, out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise DeasError(f"--output {out} is a file, not a folder")
     saved_path = out / "train_config.json"
     has_ckpt = latest_checkpoint(out / "checkpoints") is not None
     if not cfg.resume:
@@ -371,7 +381,12 @@ def _check_resume(cfg: TrainConfig, out: Path) -> None:
         return
     if not saved_path.is_file():
         raise DeasError(f"{out}: nothing to resume (no train_config.json); drop --resume to start a new run")
-    saved = json.loads(saved_path.read_text())
+    try:
+        saved = json.loads(saved_path.read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise DeasError(
+            f"{saved_path}: unreadable ({exc}); cannot check that --resume uses the same settings"
+        ) from exc
     now = cfg.to_dict()
     diff = sorted(k for k in now if k not in _RESUMABLE_CHANGES and saved.get(k) != now[k])
     if diff:
@@ -506,11 +521,9 @@ def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
 
 
 def _save(accelerator, core: Learner, optimizer, generator: torch.Generator, step: int, root: Path) -> None:
-    states = (
-        accelerator.gather(generator.get_state().unsqueeze(0))
-        if accelerator.num_processes > 1
-        else generator.get_state().unsqueeze(0)
-    )
+    states = generator.get_state().unsqueeze(0)
+    if accelerator.num_processes > 1:  # NCCL gathers device tensors only
+        states = accelerator.gather(states.to(accelerator.device)).cpu()
     if not accelerator.is_main_process:
         return
     opt_tensors, opt_meta = optimizer_to_tensors(optimizer)

@@ -88,3 +88,30 @@ def test_from_pretrained_errors_name_the_file(tmp_path):
 def test_invalid_config_is_rejected():
     with pytest.raises(DeasError, match="action_dim"):
         CriticConfig(embedding_dim=1, proprio_dim=1, action_dim=0)
+
+
+def test_batch_size_disagreement_is_a_clear_error():
+    c = _critic()
+    with pytest.raises(DeasError, match="disagree on the batch size"):
+        c.score(torch.randn(2, 6), torch.randn(4, 3), torch.randn(4, 3, 4, 2))
+    with pytest.raises(DeasError, match="disagree on the batch size"):
+        c.score(torch.randn(4, 6), torch.randn(4, 3), torch.randn(5, 3, 4, 2))
+    state_free = _critic(embedding_dim=0, proprio_dim=0)
+    assert state_free.score(None, None, torch.randn(3, 2, 4, 2)).shape == (3, 2)
+
+
+def test_constant_training_column_does_not_amplify_inference_noise():
+    c = _critic()
+    c.set_normalization("proprio", torch.tensor([0.0, 5.0, 1.0]), torch.tensor([1.0, 0.0, 1e-7]))
+    assert c.proprio_std.tolist() == [1.0, 1.0, 1.0]
+
+
+def test_unexpected_tensors_in_the_weights_file_are_named(tmp_path):
+    from safetensors.torch import load_file, save_file
+
+    _critic().save_pretrained(tmp_path)
+    state = load_file(str(tmp_path / "model.safetensors"))
+    state["stray.weight"] = torch.zeros(1)
+    save_file(state, str(tmp_path / "model.safetensors"))
+    with pytest.raises(DeasError, match=r"unexpected \['stray.weight'\]"):
+        Critic.from_pretrained(tmp_path)

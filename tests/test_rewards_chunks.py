@@ -132,8 +132,10 @@ def test_universal_support_bounds_every_return_and_is_tight(h, g1, g2, length):
         rew = rng.uniform(-1, 2, size=n)
         assert lo - 1e-9 <= dual_discounted(rew, h, g1, g2) <= hi + 1e-9
     # constant extreme rewards over the longest episode reach the bounds (tightness)
-    assert dual_discounted(np.full(length, 2.0), h, g1, g2) == pytest.approx(hi, rel=1e-9) or length % h
-    assert dual_discounted(np.full(h * -(-length // h), -1.0), h, g1, g2) == pytest.approx(lo, rel=1e-9)
+    # constant extreme rewards over K = ceil(L / H) whole chunks reach the bounds (tightness)
+    steps = h * -(-length // h)
+    assert dual_discounted(np.full(steps, 2.0), h, g1, g2) == pytest.approx(hi, rel=1e-9)
+    assert dual_discounted(np.full(steps, -1.0), h, g1, g2) == pytest.approx(lo, rel=1e-9)
 
 
 def test_paper_formula_swaps_the_discounts():
@@ -187,9 +189,38 @@ def _chain_fixed_point(mode: str, g1: float, g2: float, n_states: int = 12, h: i
 
 
 def test_sparse_reward_with_dual_discount_prefers_not_finishing_and_cost_fixes_it():
+    """The issue's own chain (5 of 12 states misranked) is not spelled out; this one offers every
+    "walk k steps, then stay" option, and the sparse reward misranks every state 3 or more steps out."""
     go, short = _chain_fixed_point("success", 0.9, 0.99)
     misranked = int((short > go + 1e-9).sum())
     assert misranked == 10  # from 3 steps out, stopping short outranks walking straight to the goal
     for mode, g1, g2 in (("success-cost", 0.9, 0.99), ("success", 0.99, 0.99)):
         go, short = _chain_fixed_point(mode, g1, g2)
         assert (go > short + 1e-9).all(), mode
+
+
+def test_empty_episodes_and_all_zero_rewards():
+    r = _rollouts([3, 0, 2, 0], [True, False, True, False])
+    lab = label_rewards(r)
+    assert lab.terminal.tolist() == [True, False, True, False]
+    assert lab.success.tolist() == [True, False, True, False]
+    zeros = _rollouts([3, 2], [False, False], reward=np.zeros(5, np.float32), success=None)
+    with pytest.raises(DeasError, match="every reward in 'next.reward' is 0"):
+        label_rewards(zeros)
+    assert label_rewards(zeros, "reward").reward.tolist() == [0] * 5
+
+
+@pytest.mark.parametrize("support", ["universal", "data-centric"])
+def test_support_covers_the_infinite_horizon_value_of_time_limited_failures(support):
+    """Time-limited episodes bootstrap past their end, so a policy that never succeeds has the
+    value -c1 / (1 - gamma2^H) whatever the episode length; the support must reach it."""
+    from deas_vla.train import TrainConfig, prepare_data
+
+    r = _rollouts([64] * 20, [False] * 20)
+    h = 8
+    data = prepare_data(TrainConfig(horizon=h, support=support, val_fraction=0.0), r)
+    fixed_point = -(1 - 0.9**h) / (1 - 0.9) / (1 - 0.99**h)
+    if support == "universal":  # exactly the bound of an unending episode
+        assert data.support == pytest.approx((fixed_point, 0.0))
+    else:  # the padded quantiles of tail-bootstrapped returns
+        assert data.support[0] < fixed_point < data.support[1]

@@ -284,7 +284,7 @@ def test_missing_state_key():
     sampler = ValueGuidedSampler(lambda obs, n: torch.randn(1, n, H, A), make_critic(), n=2)
     obs = obs_batch(1)
     obs["state"] = obs.pop("observation.state")
-    with pytest.raises(DeasError, match="no key 'observation.state'.*\\['state'\\]"):
+    with pytest.raises(DeasError, match=r"no key\(s\) \['observation.state'\].*\['state'\]"):
         sampler.sample(obs)
 
 
@@ -343,3 +343,23 @@ def test_state_encoder_is_rebuilt_from_the_critic_fingerprint():
     res = ValueGuidedSampler(noisy_policy(), critic, n=4, generator=0).sample(obs)
     expected = critic.score(obs["observation.environment_state"], obs["observation.state"], res.candidates)
     torch.testing.assert_close(res.scores, expected)
+
+
+def test_several_state_keys_are_concatenated_in_training_order():
+    torch.manual_seed(0)
+    cfg = CriticConfig(
+        embedding_dim=0,
+        proprio_dim=P,
+        action_dim=A,
+        horizon=H,
+        q_hidden=(16,),
+        v_hidden=(8,),
+        state_key="observation.state,gripper",
+    )
+    critic = Critic(cfg).eval()
+    obs = {"observation.state": torch.randn(2, P - 2), "gripper": torch.randn(2, 2)}
+    res = ValueGuidedSampler(noisy_policy(), critic, n=3, generator=0).sample(obs)
+    proprio = torch.cat([obs["observation.state"], obs["gripper"]], -1)
+    torch.testing.assert_close(res.scores, critic.score(None, proprio, res.candidates))
+    with pytest.raises(DeasError, match=r"no key\(s\) \['gripper'\]"):
+        ValueGuidedSampler(noisy_policy(), critic, n=3).sample({"observation.state": torch.randn(2, P - 2)})

@@ -66,12 +66,12 @@ def _run(out: Path, steps: int, resume: bool, kill_after_checkpoint: bool = Fals
     code = _SCRIPT.format(tests=str(TESTS), out=str(out), steps=steps, resume=resume, small=SMALL)
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     if kill_after_checkpoint:
+        # killed right after the second checkpoint appears: mid-training, 80 steps before the end
         deadline = time.time() + 120
-        while not (out / "checkpoints" / "latest").exists():
+        while not (out / "checkpoints" / "step-00000040").exists():
             assert proc.poll() is None, proc.stdout.read().decode()
             assert time.time() < deadline
-            time.sleep(0.01)
-        time.sleep(0.3)  # somewhere in the next steps, possibly mid-checkpoint
+            time.sleep(0.005)
         proc.send_signal(signal.SIGKILL)
         proc.wait()
         return

@@ -75,3 +75,14 @@ class Rollouts:
     def episode_ids(self) -> np.ndarray:
         """``(T,)`` int64 position (0..E-1) of the episode each row belongs to."""
         return np.repeat(np.arange(self.num_episodes, dtype=np.int64), self.episode_lengths)
+
+    def episode_any(self, mask: np.ndarray) -> np.ndarray:
+        """``(E,)`` bool: whether any frame of each episode has ``mask (T,)`` set (empty episodes: False)."""
+        return np.bincount(self.episode_ids()[mask.astype(bool)], minlength=self.num_episodes) > 0
+
+    def episode_last(self, mask: np.ndarray) -> np.ndarray:
+        """``(E,)`` bool: ``mask (T,)`` at each episode's last frame (empty episodes: False)."""
+        out = np.zeros(self.num_episodes, dtype=bool)
+        full = self.episode_lengths > 0
+        out[full] = mask.astype(bool)[(self.episode_starts + self.episode_lengths - 1)[full]]
+        return out

@@ -61,8 +61,8 @@ def frame_success(r: Rollouts) -> np.ndarray | None:
         return r.reward > 0.5
     if r.episode_success is not None:
         s = np.zeros(r.num_frames, dtype=bool)
-        last = r.episode_starts + r.episode_lengths - 1
-        s[last[r.episode_success.astype(bool)]] = True
+        chosen = r.episode_success.astype(bool) & (r.episode_lengths > 0)
+        s[(r.episode_starts + r.episode_lengths - 1)[chosen]] = True
         return s
     return None
 
@@ -84,15 +84,18 @@ def label_rewards(
     if terminal not in TERMINAL_RULES:
         raise DeasError(f"--terminal must be one of {list(TERMINAL_RULES)}, got {terminal!r}")
     succ = frame_success(r)
-    last = r.episode_starts + r.episode_lengths - 1
-    ep_success = np.logical_or.reduceat(succ, r.episode_starts) if succ is not None else None
+    ep_success = r.episode_any(succ) if succ is not None else None
     if mode == "auto":
         if r.reward is not None and not _is_binary(r.reward):
             mode = "reward"
         elif succ is not None:
             mode = "success-cost"
-        elif r.reward is not None:  # all-zero rewards and no success information at all
-            mode = "reward"
+        elif r.reward is not None:  # an all-zero 0/1 column, e.g. RoboCasa's rewards (always 0)
+            raise DeasError(
+                f"{r.source}: every reward in '{r.keys.get('reward', 'next.reward')}' is 0 and there is no success "
+                "information, so nothing can be learned; add a success column (--success-key) or pass "
+                "--reward reward to train on the zeros anyway"
+            )
         else:
             raise DeasError(
                 f"{r.source}: no reward or success information: looked for '{r.keys.get('reward', 'next.reward')}', "
@@ -135,14 +138,14 @@ def label_rewards(
         note = f"stage reward: completed stages in '{stage_key}' minus {num_stages}"
         if succ is None:
             succ = done_stages >= num_stages
-            ep_success = succ[last]
+            ep_success = r.episode_any(succ)
 
     if terminal == "success":
-        term = succ[last] if succ is not None else np.zeros(r.num_episodes, dtype=bool)
+        term = r.episode_last(succ) if succ is not None else np.zeros(r.num_episodes, dtype=bool)
     elif terminal == "done":
         if r.done is None:
             raise DeasError(f"{r.source}: --terminal done needs a '{r.keys.get('done', 'next.done')}' column")
-        term = r.done.astype(bool)[last]
+        term = r.episode_last(r.done)
     else:
         term = np.zeros(r.num_episodes, dtype=bool)
     if ep_success is None:

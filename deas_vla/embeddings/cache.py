@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from deas_vla.checkpoint import atomic_write_json
 from deas_vla.data.episodes import Rollouts
 from deas_vla.embeddings.base import Encoder, fingerprint_mismatch
 from deas_vla.errors import DeasError
@@ -126,12 +127,6 @@ def _memmap(path: Path) -> np.ndarray:
     if end - start != shape[0] * shape[1] * 4 or path.stat().st_size < 8 + n + end:
         raise DeasError(f"{path}: truncated ({path.stat().st_size} bytes for a {shape} tensor)")
     return np.memmap(path, dtype="<f4", mode="c", offset=8 + n + start, shape=shape)
-
-
-def _atomic_json(path: Path, obj: dict) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2))
-    os.replace(tmp, path)
 
 
 def _read_meta(cache_dir: Path) -> dict:
@@ -326,7 +321,7 @@ def write_embedding_cache(
         }
         (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
         save_file({"episode_index": episodes, "frame_index": frames}, str(out / INDEX_FILE))
-        _atomic_json(out / META_FILE, meta)
+        atomic_write_json(meta, out / META_FILE)
     elif meta["complete"]:
         print(f"{out}: embedding cache already complete ({meta['num_frames']} frames x {meta['dim']})")
         return out
@@ -364,7 +359,7 @@ def write_embedding_cache(
 
     _write_streamed(out / EMBEDDINGS_FILE, (meta["num_frames"], dim), chunks(), {"format": CACHE_FORMAT})
     meta["complete"] = True
-    _atomic_json(out / META_FILE, meta)
+    atomic_write_json(meta, out / META_FILE)
     for s in meta["shards"]:
         (out / s["file"]).unlink()
     (out / SHARD_DIR).rmdir()

@@ -29,6 +29,7 @@ from typing import Any
 
 import torch
 
+from deas_vla.adapters.base import masked_mean
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError, require
 
@@ -57,15 +58,6 @@ def resolve_device_dtype(device: str | None, dtype: str | None) -> tuple[torch.d
     if dtype not in _DTYPES:
         raise DeasError(f"--dtype {dtype!r}: choose one of {sorted(_DTYPES)}")
     return dev, _DTYPES[dtype]
-
-
-def masked_mean(hidden: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean of ``hidden (B, S, D)`` over the positions where ``mask (B, S)`` is non-zero, in float32."""
-    hidden = hidden.float()
-    if mask is None:
-        return hidden.mean(1)
-    m = mask.to(device=hidden.device, dtype=torch.float32).unsqueeze(-1)
-    return (hidden * m).sum(1) / m.sum(1).clamp_min(1.0)
 
 
 class HFEncoder(Encoder):
