@@ -22,12 +22,32 @@ def test_import_deas_vla_loads_no_heavy_optional_module():
 
 def test_wheel_contains_adapters_and_recipes_under_deas_vla(tmp_path):
     pytest.importorskip("setuptools")
-    subprocess.run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w",
-                    str(tmp_path), str(ROOT)], check=True, capture_output=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(tmp_path),
+            str(ROOT),
+        ],
+        check=True,
+        capture_output=True,
+    )
     (wheel,) = tmp_path.glob("deas_vla-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
-    for module in ("deas_vla/adapters/base.py", "deas_vla/adapters/lerobot.py", "deas_vla/adapters/gr00t.py",
-                   "deas_vla/recipes/demo.py", "deas_vla/embeddings/cache.py", "deas_vla/data/load.py"):
+    for module in (
+        "deas_vla/adapters/base.py",
+        "deas_vla/adapters/lerobot.py",
+        "deas_vla/adapters/gr00t.py",
+        "deas_vla/recipes/demo.py",
+        "deas_vla/embeddings/cache.py",
+        "deas_vla/data/load.py",
+    ):
         assert module in names, module
     assert not any(n.startswith(("adapters/", "recipes/", "tests/")) for n in names)
     entry = next(n for n in names if n.endswith("entry_points.txt"))
