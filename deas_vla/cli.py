@@ -19,6 +19,8 @@ _COMMANDS = [
     "deas_vla.data.inspect",
     "deas_vla.embeddings.cache",
     "deas_vla.train",
+    "deas_vla.recipes.demo",
+    "deas_vla.recipes.robocasa",
 ]
 
 

@@ -1,0 +1,507 @@
+"""The recipes on real robosuite/mujoco envs: episode loop, seeding, splits, observation mapping,
+rollout writing and resume, metrics, the report, the RoboCasa recipe's RoboCasa-free parts, and
+one tiny end-to-end demo run."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("robosuite")
+pytest.importorskip("lerobot")
+
+from deas_vla.errors import DeasError  # noqa: E402
+from deas_vla.recipes import robocasa as rc  # noqa: E402
+from deas_vla.recipes.evaluate import (  # noqa: E402
+    MethodResult,
+    comparisons,
+    format_table,
+    mcnemar_p,
+    wilson_interval,
+    write_report,
+)
+from deas_vla.recipes.robosuite_env import (  # noqa: E402
+    ENV_STATE_KEY,
+    STATE_KEY,
+    EnvConfig,
+    RobosuiteEnv,
+    groot_obs,
+    run_episode,
+    seeds,
+    task_spec,
+)
+from deas_vla.recipes.scripted import ScriptedConfig, ScriptedPolicy  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def lift() -> RobosuiteEnv:
+    return RobosuiteEnv(EnvConfig(task="Lift", max_steps=40))
+
+
+def test_seeding_fixes_the_scene_and_splits_are_disjoint(lift: RobosuiteEnv) -> None:
+    a = lift.reset(7)[ENV_STATE_KEY].copy()
+    b = lift.reset(8)[ENV_STATE_KEY].copy()
+    c = lift.reset(7)[ENV_STATE_KEY].copy()
+    np.testing.assert_array_equal(a, c)
+    assert not np.allclose(a[:3], b[:3])
+    policy = ScriptedPolicy("Lift", seed=3)
+    runs = []
+    for _ in range(2):
+        policy.reseed(3)
+        runs.append(run_episode(lift, lambda o: policy(o, 1)[0], seed=11, record=False))
+    np.testing.assert_array_equal(runs[0].actions, runs[1].actions)
+    assert len(runs[0]) == len(runs[1])
+    split = {name: set(seeds(name, 5000, "Lift")) for name in ("collect", "bc", "dev", "eval")}
+    names = list(split)
+    for i, x in enumerate(names):
+        for y in names[i + 1 :]:
+            assert not split[x] & split[y], (x, y)
+    assert not set(seeds("eval", 100, "Lift")) & set(seeds("eval", 100, "Stack"))
+    with pytest.raises(DeasError, match="valid: collect, bc, eval, dev"):
+        seeds("test", 3)
+    with pytest.raises(DeasError, match="valid tasks: Lift, Stack, PickPlaceCan"):
+        task_spec("Lfit")
+
+
+def test_model_is_built_under_a_fixed_seed(lift: RobosuiteEnv) -> None:
+    # robosuite samples the cube's size when it builds the model; without a fixed seed the same
+    # episode seed gave other episodes in other processes (evaluation workers)
+    np.random.seed(12345)
+    np.random.random(7)
+    other = RobosuiteEnv(EnvConfig(task="Lift", max_steps=40))
+    np.testing.assert_array_equal(other.env.cube.size, lift.env.cube.size)
+    state = np.random.get_state()[1].copy()
+    RobosuiteEnv(EnvConfig(task="Lift", max_steps=40))
+    np.testing.assert_array_equal(np.random.get_state()[1], state)  # the caller's global RNG is left alone
+
+
+def test_observation_mapping(lift: RobosuiteEnv) -> None:
+    obs = lift.reset(0)
+    raw = lift.raw
+    expected = np.concatenate([raw["robot0_eef_pos"], raw["robot0_eef_quat"], raw["robot0_gripper_qpos"]])
+    np.testing.assert_allclose(obs[STATE_KEY], expected, rtol=1e-6)
+    np.testing.assert_allclose(obs[ENV_STATE_KEY], raw["object-state"], rtol=1e-6)
+    assert obs[STATE_KEY].dtype == np.float32 and obs["task"] == "lift the red cube"
+    g = groot_obs(raw, (), lift.task)
+    assert g["state.eef_pos"].shape == (1, 3) and g["state.eef_quat"].shape == (1, 4)
+    assert g["state.gripper_qpos"].shape == (1, 2) and g["state.object"].shape == (1, 10)
+    assert g["annotation.human.action.task_description"] == ["lift the red cube"]
+    feats = lift.features()
+    assert feats[STATE_KEY]["shape"] == (9,) and feats[ENV_STATE_KEY]["shape"] == (10,)
+    assert {"next.reward", "next.success", "next.done", "action"} <= set(feats)
+
+
+def test_camera_images_are_upright_and_mapped_for_groot() -> None:
+    env = RobosuiteEnv(EnvConfig(task="Lift", cameras=("agentview",), camera_size=16, max_steps=5))
+    obs = env.reset(0)
+    img = obs["observation.images.agentview"]
+    assert img.shape == (16, 16, 3) and img.dtype == np.uint8
+    np.testing.assert_array_equal(img, env.raw["agentview_image"][::-1])
+    assert env.groot_obs()["video.agentview"].shape == (1, 16, 16, 3)
+    assert env.features()["observation.images.agentview"]["dtype"] == "video"
+    # the RoboCasa mapping reads the same kind of raw dict (camera names are RoboCasa's there)
+    views = {"agentview": "left_view"}
+    lr = rc.to_lerobot(
+        env.raw, "t", cameras=("agentview",), parts=(("gripper_qpos", "robot0_gripper_qpos", 2),), views=views
+    )
+    assert lr["observation.images.left_view"].shape == (16, 16, 3)
+    env.close()
+
+
+def test_episode_ends_at_success_or_time_limit(lift: RobosuiteEnv) -> None:
+    nominal = ScriptedPolicy("Lift", ScriptedConfig(noise_scale=0.0))
+    ep = run_episode(lift, lambda o: nominal(o, 1)[0], seed=0)
+    assert ep.succeeded and len(ep) < lift.time_limit
+    assert ep.success[-1] and not ep.success[:-1].any()
+    assert ep.done[-1] and not ep.done[:-1].any() and ep.reward[-1] == 1.0 and ep.reward[:-1].sum() == 0
+    assert len(ep.frames) == len(ep)
+    idle = run_episode(lift, lambda o: np.zeros((16, 7), np.float32), seed=0)
+    assert not idle.succeeded and len(idle) == lift.time_limit and idle.done[-1]
+    with pytest.raises(DeasError, match=r"expected \(K, 7\)"):
+        run_episode(lift, lambda o: np.zeros((4, 3)), seed=0)
+
+
+def test_scripted_candidates_differ(lift: RobosuiteEnv) -> None:
+    policy = ScriptedPolicy("Lift", seed=0)
+    obs = lift.reset(1)
+    cands = policy(obs, 6)
+    assert cands.shape == (6, 16, 7) and cands.dtype == np.float32
+    diffs = [np.abs(cands[i] - cands[j]).max() for i in range(6) for j in range(i + 1, 6)]
+    assert min(diffs) > 1e-3
+    assert np.abs(cands).max() <= 1.0
+    quiet = ScriptedPolicy("Lift", ScriptedConfig(noise_scale=0.0))
+    np.testing.assert_array_equal(quiet(obs, 2)[0], quiet(obs, 2)[1])
+    np.testing.assert_array_equal(quiet(obs, 1)[0], quiet.nominal(obs))
+    with pytest.raises(DeasError, match="one observation at a time"):
+        policy({STATE_KEY: np.zeros((2, 9)), ENV_STATE_KEY: np.zeros((2, 10))}, 1)
+
+
+def test_collect_writes_lerobot_v3_and_resumes(tmp_path: Path, lift: RobosuiteEnv) -> None:
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+
+    root = tmp_path / "rollouts"
+    runner = ChunkPolicyRunner(ScriptedPolicy("Lift"))
+    first = collect(lift, runner, root, 3, policy_name="scripted", segment=2, progress=False)
+    assert first.num_episodes == 3
+
+    class Interrupting(ChunkPolicyRunner):
+        calls = 0
+
+        def __call__(self, obs):
+            Interrupting.calls += 1
+            if Interrupting.calls == 2:
+                raise KeyboardInterrupt
+            return super().__call__(obs)
+
+    with pytest.raises(KeyboardInterrupt):
+        collect(lift, Interrupting(ScriptedPolicy("Lift")), root, 6, policy_name="scripted", progress=False)
+    kept = load_rollouts(root)
+    assert kept.num_episodes == 3  # the interrupted episode is dropped, finished ones are kept
+    done = collect(lift, runner, root, 5, policy_name="scripted", progress=False)
+    assert done.resumed_from == 3 and done.num_episodes == 5
+
+    r = load_rollouts(root, embedding_key=ENV_STATE_KEY)
+    assert r.num_episodes == 5 and r.state_dim == 9 and r.embedding.shape[1] == 10 and r.action_dim == 7
+    last = r.episode_starts + r.episode_lengths - 1
+    assert r.done[last].all() and r.done.sum() == 5
+    assert (r.success.sum()) == sum(done.successes) and not r.success[
+        np.setdiff1d(np.arange(r.num_frames), last)
+    ].any()
+    meta = json.loads((root / "meta" / "deas_collection.json").read_text())
+    assert meta["seeds"] == seeds("collect", 5, "Lift")
+    # episode 3 (written after the resume) is the episode an uninterrupted run writes for its seed
+    runner.reset(meta["seeds"][3])
+    again = run_episode(lift, runner, meta["seeds"][3], record=False)
+    s, n = r.episode_starts[3], r.episode_lengths[3]
+    np.testing.assert_allclose(r.action[s : s + n], again.actions, atol=1e-6)
+    with pytest.raises(DeasError, match="another collection"):
+        collect(lift, runner, root, 6, policy_name="other", progress=False)
+
+
+def _collect_then_die(root: str) -> None:
+    """Child process: collect with commits every 2 episodes and die (``os._exit``: no finalisers,
+    no ``finally`` blocks, what SIGKILL leaves behind) when the fourth episode starts."""
+    import os
+
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+
+    class DiesAtFourthEpisode(ChunkPolicyRunner):
+        episodes = 0
+
+        def reset(self, seed: int) -> None:
+            DiesAtFourthEpisode.episodes += 1
+            if DiesAtFourthEpisode.episodes == 4:
+                os._exit(3)
+            super().reset(seed)
+
+    env = RobosuiteEnv(EnvConfig(task="Lift", max_steps=40))
+    collect(
+        env,
+        DiesAtFourthEpisode(ScriptedPolicy("Lift")),
+        root,
+        10,
+        policy_name="scripted",
+        segment=2,
+        progress=False,
+    )
+
+
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded, use of fork:DeprecationWarning")
+def test_hard_kill_rolls_back_to_the_last_commit(tmp_path: Path, lift: RobosuiteEnv) -> None:
+    import multiprocessing
+
+    if "fork" not in multiprocessing.get_all_start_methods():
+        pytest.skip("needs fork (a spawned child re-imports robosuite and lerobot: ~20 s)")
+
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+
+    root = tmp_path / "rollouts"
+    proc = multiprocessing.get_context("fork").Process(target=_collect_then_die, args=(str(root),))
+    proc.start()
+    proc.join(180)
+    assert proc.exitcode == 3
+    info = json.loads((root / "meta" / "info.json").read_text())
+    record = json.loads((root / "meta" / "deas_collection.json").read_text())
+    assert info["total_episodes"] == 3 and len(record["seeds"]) == 2  # episode 2 saved, not committed
+    res = collect(
+        lift, ChunkPolicyRunner(ScriptedPolicy("Lift")), root, 4, policy_name="scripted", progress=False
+    )
+    assert res.resumed_from == 2 and res.num_episodes == 4
+    r = load_rollouts(root)
+    assert r.num_episodes == 4 and r.episode_lengths.sum() == sum(res.lengths)
+
+
+def test_wilson_and_mcnemar() -> None:
+    lo, hi = wilson_interval(0, 10)
+    assert lo == 0.0 and hi == pytest.approx(0.2775, abs=1e-4)
+    lo, hi = wilson_interval(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    lo, hi = wilson_interval(150, 150)
+    assert hi == 1.0 and lo == pytest.approx(0.9750, abs=1e-3)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(DeasError):
+        wilson_interval(11, 10)
+    base = [False] * 5 + [True] * 5
+    better = [True] * 10
+    assert mcnemar_p(base, better) == pytest.approx(2 / 2**5)
+    assert mcnemar_p(base, base) == 1.0
+    assert mcnemar_p([True, False], [False, True]) == 1.0
+
+
+def test_report_table_and_plots(tmp_path: Path) -> None:
+    seeds_ = list(range(10))
+    results = [
+        MethodResult("base", seeds_, [True, False] * 5, [50] * 10),
+        MethodResult("deas-greedy", seeds_, [True] * 9 + [False], [40] * 10, score_spread=3.0),
+    ]
+    comp = comparisons(results)
+    assert comp["deas-greedy"]["difference"] == pytest.approx(0.4)
+    assert comp["deas-greedy"]["mcnemar_p"] == pytest.approx(
+        mcnemar_p(results[0].successes, results[1].successes)
+    )
+    table = format_table(results)
+    assert "base policy" in table and "90.0%" in table and "+40.0" in table and "9/10" in table
+    traces = [np.linspace(-10, 0, 30), np.linspace(-30, -20, 50)]
+    paths = write_report(tmp_path, results, {"title": "t"}, traces, [True, False], ["a note"])
+    for key in ("success_plot", "value_plot"):
+        assert paths[key].read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    rec = json.loads(paths["results"].read_text())
+    assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy"]
+    assert rec["results"][1]["ci95"][0] < 0.9 < rec["results"][1]["ci95"][1]
+    assert rec["value_auroc_by_step"]["0"] == {"auroc": 1.0, "episodes": 2}
+    assert rec["value_auroc_by_step"]["32"]["episodes"] == 1 and "48" in rec["value_auroc_by_step"]
+    md = paths["report"].read_text()
+    assert "success_rates.png" in md and "value_traces.png" in md and "a note" in md
+    with pytest.raises(DeasError, match="different seeds"):
+        comparisons([results[0], MethodResult("x", [1], [True], [3])])
+
+
+def test_robocasa_names_splits_and_plan() -> None:
+    assert rc.env_name("PnPCounterToMicrowave", "1.0.1") == "PickPlaceCounterToMicrowave"
+    assert rc.env_name("PickPlaceCounterToMicrowave", "0.2.0") == "PnPCounterToMicrowave"
+    assert rc.env_name("CoffeeSetupMug", "1.0") == "CoffeeSetupMug"
+    assert rc.horizon("PnPCounterToMicrowave", "0.2.0") == 600
+    assert rc.horizon("PnPCounterToMicrowave", "1.0.1") == 1050
+    assert rc.horizon("TurnOffStove", "0.2.0") == 500
+    with pytest.raises(DeasError, match="several 0.2 counterparts"):
+        rc.env_name("OpenCabinet", "0.2.0")
+    with pytest.raises(DeasError, match="valid tasks: PnPCounterToCab, PickPlaceCounterToCabinet"):
+        rc.find_task("PnPCounterToMicrowav")
+    assert set(rc.PAPER_TASKS) <= {t.v02 for t in rc.TASKS}
+    assert len(rc.TASKS) == 24
+    assert (rc.object_split("0.2.0", False), rc.object_split("0.2.0", True)) == ("A", "B")
+    assert (rc.object_split("1.0.1", False), rc.object_split("1.0.1", True)) == ("pretrain", "target")
+    plan = rc.eval_plan()
+    assert len(plan) == 150 and len({t.seed for t in plan}) == 150
+    for g in range(3):
+        per_scene = [sum(1 for t in plan if t.group == g and t.scene == s) for s in rc.EVAL_SCENES]
+        assert per_scene == [10] * 5
+    assert not {t.seed for t in plan} & set(rc.collection_plan(300))
+    a = rc.groot_action_to_env(np.array([[0, 0, 0, 0, 0, 0, 0.7, 0, 0, 0, 0, 0.2]]))
+    assert a[0, 6] == 1.0 and a[0, 11] == -1.0
+
+
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded, use of fork:DeprecationWarning")
+def test_robocasa_env_loop_and_rollouts_on_a_panda_omron_robosuite_env(tmp_path: Path) -> None:
+    """RoboCasa's robot (PandaOmron, 12-dim actions, base and base-to-eef states) in a plain
+    robosuite scene, wrapped by the recipe's env: reset/step/time limit, both observation
+    vocabularies and a rollout dataset with camera videos."""
+    import os
+
+    import robosuite
+
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    cams = ("agentview", "robot0_eye_in_hand")
+    suite_env = robosuite.make(
+        "Lift",
+        robots="PandaOmron",
+        has_renderer=False,
+        has_offscreen_renderer=True,
+        use_camera_obs=True,
+        camera_names=list(cams),
+        camera_heights=32,
+        camera_widths=32,
+        hard_reset=False,
+    )
+    cfg = rc.RoboCasaConfig(
+        task="PnPCounterToMicrowave", cameras=cams, camera_size=32, max_steps=4, groot_keys=True
+    )
+    env = rc.RoboCasaEnv(cfg, env=suite_env, version="1.0.1")
+    assert env.name == "PickPlaceCounterToMicrowave" and env.time_limit == 4
+    obs = env.reset(3)
+    raw = env.raw
+    assert obs[STATE_KEY].shape == (16,) and obs[STATE_KEY].dtype == np.float32
+    np.testing.assert_allclose(obs[STATE_KEY][:3], raw["robot0_base_to_eef_pos"], rtol=1e-6)
+    np.testing.assert_allclose(obs[STATE_KEY][7:9], raw["robot0_gripper_qpos"], rtol=1e-6)
+    assert obs["observation.images.wrist_view"].shape == (32, 32, 3)  # RoboCasa's wrist camera
+    assert obs["state.end_effector_rotation_relative"].shape == (1, 4) and obs[
+        "state.base_position"
+    ].shape == (1, 3)
+    assert obs["video.agentview"].shape == (1, 32, 32, 3) and obs["video.wrist_view"].shape == (1, 32, 32, 3)
+    with pytest.raises(DeasError, match="12-dim actions"):
+        env.step(np.zeros(7))
+
+    def wiggle(o, n):
+        return np.tile(np.r_[0.2 * np.ones(6), 1.0, np.zeros(5)].astype(np.float32), (n, 16, 1))
+
+    small = rc.RoboCasaEnv(
+        rc.RoboCasaConfig(task="TurnOffStove", cameras=cams, camera_size=16), env=suite_env
+    )
+    with pytest.raises(DeasError, match="at least 32"):
+        collect(small, ChunkPolicyRunner(wiggle), tmp_path / "small", 1, episode_seeds=[0], progress=False)
+    res = collect(
+        env,
+        ChunkPolicyRunner(wiggle),
+        tmp_path / "rc",
+        2,
+        policy_name="wiggle",
+        progress=False,
+        episode_seeds=rc.collection_plan(2),
+    )
+    assert res.lengths == [4, 4] and res.successes == [False, False]
+    r = load_rollouts(tmp_path / "rc")
+    assert r.num_episodes == 2 and r.state_dim == 16 and r.action_dim == 12
+    info = json.loads((tmp_path / "rc" / "meta" / "info.json").read_text())
+    assert info["features"]["observation.images.agentview"]["dtype"] == "video"
+    assert not any(k.startswith(("video.", "state.")) for k in info["features"])  # GR00T keys stay out
+    assert sorted(p.name for p in (tmp_path / "rc" / "videos").iterdir()) == [
+        "observation.images.agentview",
+        "observation.images.wrist_view",
+    ]
+    env.close()
+
+
+def test_robocasa_without_robocasa_exits_with_instructions(capsys: pytest.CaptureFixture) -> None:
+    from deas_vla.cli import main
+
+    if rc.robocasa_status()[0] is not None:
+        pytest.skip("RoboCasa is installed here")
+    assert main(["robocasa", "check", "--task", "TurnOffStove"]) == 2
+    err = capsys.readouterr().err
+    assert "git clone https://github.com/robocasa/robocasa" in err and "download_kitchen_assets" in err
+    assert main(["robocasa", "tasks"]) == 0
+    assert "PickPlaceMicrowaveToCounter" in capsys.readouterr().out
+    assert (
+        main(["robocasa", "evaluate", "--task", "Nope", "--policy", "a:b", "--critic", "c", "--output", "o"])
+        == 2
+    )
+    assert "valid tasks" in capsys.readouterr().err
+
+
+def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
+    from deas_vla import Critic
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.demo import DemoConfig, run_demo
+
+    cfg = DemoConfig(
+        quick=True,
+        output=str(tmp_path / "demo"),
+        episodes=4,
+        eval_episodes=2,
+        critic_steps=4,
+        critic_width=32,
+        critic_depth=1,
+        batch_size=16,
+        n=3,
+        max_steps=32,
+        workers=1,
+        progress=False,
+    )
+    out = run_demo(cfg)
+    run = out["run_dir"]
+    assert load_rollouts(run / "rollouts").num_episodes == 4
+    for name, h in (("critic_h16", 16), ("critic_h1", 1)):
+        critic = Critic.from_pretrained(run / name)
+        assert critic.config.horizon == h and critic.config.embedding_fingerprint["key"] == ENV_STATE_KEY
+    rec = json.loads((run / "results.json").read_text())
+    assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy", "deas-softmax", "iql-h1"]
+    assert all(r["episodes"] == 2 for r in rec["results"])
+    assert rec["per_episode"]["base"]["seeds"] == seeds("eval", 2, "Lift")
+    assert all(not math.isnan(r["success_rate"]) for r in rec["results"])
+    for png in ("success_rates.png", "value_traces.png"):
+        assert (run / png).read_bytes()[:4] == b"\x89PNG"
+    assert (
+        "DEAS best-of-N (greedy)" in out["table"]
+        and "deas-vla demo --task Lift --policy scripted --quick" in (run / "report.md").read_text()
+    )
+    # a rerun with other critic settings redoes the critics only (the rollouts are kept); two
+    # evaluation processes give the base policy exactly the outcomes one process gave
+    stamp = (run / "rollouts" / "meta" / "info.json").stat().st_mtime
+    cfg.critic_steps, cfg.workers = 5, 2
+    run_demo(cfg)
+    assert (run / "rollouts" / "meta" / "info.json").stat().st_mtime == stamp
+    assert json.loads((run / "critic_h16" / "train_config.json").read_text())["steps"] == 5
+    again = json.loads((run / "results.json").read_text())
+    assert again["per_episode"]["base"] == rec["per_episode"]["base"]
+
+
+def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv) -> None:
+    from deas_vla import Critic, CriticConfig
+    from deas_vla.recipes.demo import DiffusionChunkPolicy, train_diffusion_bc
+    from deas_vla.recipes.evaluate import SamplerRunner
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+    from deas_vla.sampler import ValueGuidedSampler
+
+    data = collect(
+        lift,
+        ChunkPolicyRunner(ScriptedPolicy("Lift", ScriptedConfig(noise_scale=0.3))),
+        tmp_path / "bc",
+        2,
+        split="bc",
+        policy_name="scripted",
+        progress=False,
+    )
+    assert any(data.successes)
+    path = train_diffusion_bc(data.root, tmp_path / "policy", steps=2, batch_size=8, progress=False)
+    policy = DiffusionChunkPolicy(path)
+    policy.reseed(0)
+    obs = lift.reset(5)
+    a = policy(obs, 4)
+    assert a.shape == (4, 16, 7) and np.isfinite(a).all()
+    assert np.abs(a[0] - a[1]).max() > 1e-4  # fresh noise per candidate
+    policy.reseed(0)
+    np.testing.assert_allclose(policy(obs, 4), a, atol=1e-5)  # reproducible from the episode seed
+    assert policy.policy.config.horizon == 16 and policy.policy.config.n_obs_steps == 1
+    # the sampler wraps the LeRobot policy itself (its own adapter) and drives an episode
+    critic = Critic(
+        CriticConfig(
+            embedding_dim=10,
+            proprio_dim=9,
+            action_dim=7,
+            q_hidden=(16,),
+            v_hidden=(16,),
+            embedding_fingerprint={"source": "column", "key": ENV_STATE_KEY, "dim": 10},
+        )
+    )
+    sampler = ValueGuidedSampler(
+        policy.policy, critic, n=3, preprocessor=policy.preprocessor, postprocessor=policy.postprocessor
+    )
+    runner = SamplerRunner(sampler, policy)
+    runner.reset(7)
+    ep = run_episode(RobosuiteEnv(EnvConfig(task="Lift", max_steps=20)), runner, seed=7, record=False)
+    assert len(ep) == 20 and len(runner.decisions) == 2 and runner.decisions[0]["diversity"] > 0
+    # the RoboCasa recipe loads the same checkpoint as lerobot:<folder>
+    loaded = rc.load_policy(f"lerobot:{path}")
+    assert type(loaded.policy).__name__ == "DiffusionPolicy" and not loaded.groot_actions
+    assert rc.AdapterChunkPolicy(loaded)(obs, 2).shape == (2, 16, 7)
+    with pytest.raises(DeasError, match="not found"):
+        rc.load_policy(f"lerobot:{tmp_path / 'nothing'}")
+    with pytest.raises(DeasError, match="no successful episode"):
+        empty = collect(
+            lift,
+            ChunkPolicyRunner(lambda o, n: np.zeros((n, 16, 7), np.float32)),
+            tmp_path / "empty",
+            1,
+            policy_name="idle",
+            progress=False,
+        )
+        train_diffusion_bc(empty.root, tmp_path / "p2", steps=1, progress=False)
