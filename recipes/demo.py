@@ -347,14 +347,22 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     run = cfg.run_dir
     prepare_stages(cfg)
     (run / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    timings: dict[str, float] = {}
+    timings_file = run / "timings.json"
+    saved: dict[str, float] = json.loads(timings_file.read_text()) if timings_file.is_file() else {}
+    timings: dict[str, str] = {}
     t_all = time.perf_counter()
     env = RobosuiteEnv(EnvConfig(task=cfg.task, max_steps=cfg.max_steps))
     say = print if cfg.progress else (lambda *a, **k: None)
 
-    def timed(name: str, t0: float) -> None:
-        timings[name] = round(time.perf_counter() - t0, 1)
-        say(f"[demo] {name}: {timings[name]:.1f} s")
+    def timed(name: str, t0: float, reused: bool = False) -> None:
+        """Stage wall time; a stage reused from an earlier run keeps the time it took then."""
+        if reused and name in saved:
+            timings[name] = f"{saved[name]:.0f} s (earlier run, reused)"
+        else:
+            saved[name] = round(time.perf_counter() - t0, 1)
+            timings[name] = f"{saved[name]:.0f} s"
+        timings_file.write_text(json.dumps(saved, indent=2))
+        say(f"[demo] {name}: {timings[name]}")
 
     bc_info: dict[str, Any] = {}
     if cfg.policy == "scripted":
@@ -373,15 +381,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
             desc="collect BC demos (scripted)",
         )
         bc_info["demos_success_rate"] = res.success_rate
-        timed("collect BC demos", t0)
+        timed("collect BC demos", t0, reused=res.resumed_from >= cfg.bc_episodes)
         t0 = time.perf_counter()
         bc_dir = run / "diffusion_policy"
-        if not (bc_dir / "bc_info.json").is_file():
+        bc_reused = (bc_dir / "bc_info.json").is_file()
+        if not bc_reused:
             train_diffusion_bc(
                 bc_data, bc_dir, cfg.bc_steps, cfg.horizon, seed=cfg.seed, progress=cfg.progress
             )
         bc_info.update(json.loads((bc_dir / "bc_info.json").read_text()))
-        timed("train diffusion policy (BC)", t0)
+        timed("train diffusion policy (BC)", t0, reused=bc_reused)
         policy = DiffusionChunkPolicy(bc_dir)
 
     t0 = time.perf_counter()
@@ -396,14 +405,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         progress=cfg.progress,
         desc=f"collect rollouts ({cfg.policy})",
     )
-    timed("collect rollouts", t0)
+    timed("collect rollouts", t0, reused=col.resumed_from >= cfg.episodes)
 
     t0 = time.perf_counter()
+    reused = _critic_done(run / "critic_h16")
     critic_dir = train_stage_critic(cfg, data, run / "critic_h16", cfg.horizon)
-    timed(f"train DEAS critic (H={cfg.horizon})", t0)
+    timed(f"train DEAS critic (H={cfg.horizon})", t0, reused)
     t0 = time.perf_counter()
+    reused = _critic_done(run / "critic_h1")
     h1_dir = train_stage_critic(cfg, data, run / "critic_h1", 1)
-    timed("train H=1 critic", t0)
+    timed("train H=1 critic", t0, reused)
 
     eval_seeds = seeds(cfg.eval_split, cfg.eval_episodes, cfg.task)
     t0 = time.perf_counter()
@@ -412,7 +423,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     heldout = json.loads((critic_dir / "eval.json").read_text())
     heldout_h1 = json.loads((h1_dir / "eval.json").read_text())
-    timings["total"] = round(time.perf_counter() - t_all, 1)
+    timings["total (this run)"] = f"{time.perf_counter() - t_all:.0f} s"
     meta = {
         "title": f"deas-vla demo: {cfg.task}, {cfg.policy} base policy" + (" (quick)" if cfg.quick else ""),
         "command": f"`{command}`",
@@ -425,7 +436,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "selection": f"N={cfg.n} candidates per decision; softmax temperature {cfg.temperature}; whole chunk executed",
         "evaluation": f"{cfg.eval_episodes} episodes per method on {cfg.eval_split} seeds {eval_seeds[0]}..{eval_seeds[-1]} "
         "(disjoint from collection seeds; the same seeds for every method)",
-        "wall time": ", ".join(f"{k} {v:.0f} s" for k, v in timings.items()),
+        "wall time": ", ".join(f"{k} {v}" for k, v in timings.items()),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads {cfg.threads}, "
         f"{cfg.workers} evaluation processes",
     }
