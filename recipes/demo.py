@@ -112,7 +112,8 @@ class DemoConfig:
 
     @property
     def run_dir(self) -> Path:
-        return Path(self.output) / f"{self.task}-{self.policy}"
+        """``<output>/<task>-<policy>[-quick]``: a quick run never replaces a full run's stages."""
+        return Path(self.output) / f"{self.task}-{self.policy}{'-quick' if self.quick else ''}"
 
     def stage_settings(self) -> dict[str, dict[str, Any]]:
         """What each stage's output depends on (each includes the stages before it)."""
