@@ -148,7 +148,6 @@ class PreparedData:
     fingerprint: dict[str, Any] | None
     stats: dict[str, tuple[torch.Tensor, torch.Tensor]]
     support: tuple[float, float]
-    max_episode_length: int
 
 
 def _load_embedding(cfg: TrainConfig, rollouts) -> tuple[np.ndarray, dict[str, Any] | None]:
@@ -252,9 +251,7 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
         g = cfg.gamma2**cfg.horizon
         tail = torch.from_numpy(labels.reward.astype(np.float32)) * (c1 / (1 - g) if g < 1 else c1 * longest)
         support = data_centric_support(train.monte_carlo_returns(tail).numpy())
-    return PreparedData(
-        train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support, longest
-    )
+    return PreparedData(train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support)
 
 
 # ---- the learner -------------------------------------------------------------------------------
