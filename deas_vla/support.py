@@ -25,6 +25,18 @@ from deas_vla.errors import DeasError
 SUPPORT_TYPES = ("universal", "data-centric")
 
 
+def return_factor(horizon: int, gamma1: float, gamma2: float, max_episode_length: int | None = None) -> float:
+    """``c1 * c2``: the dual-discounted return of a reward of 1 at every step (module docstring)."""
+    c1 = (1 - gamma1**horizon) / (1 - gamma1) if gamma1 < 1 else float(horizon)
+    g = gamma2**horizon
+    if max_episode_length is None:
+        if g >= 1:
+            raise DeasError("universal support needs gamma2 < 1 or a maximum episode length")
+        return c1 / (1 - g)
+    k = math.ceil(max_episode_length / horizon)
+    return c1 * ((1 - g**k) / (1 - g) if g < 1 else float(k))
+
+
 def universal_support(
     r_min: float,
     r_max: float,
@@ -34,16 +46,8 @@ def universal_support(
     max_episode_length: int | None = None,
 ) -> tuple[float, float]:
     """Bounds on every dual-discounted return (module docstring); ``max_episode_length=None`` is unbounded."""
-    c1 = (1 - gamma1**horizon) / (1 - gamma1) if gamma1 < 1 else float(horizon)
-    g = gamma2**horizon
-    if max_episode_length is None:
-        if g >= 1:
-            raise DeasError("universal support needs gamma2 < 1 or a maximum episode length")
-        c2 = 1 / (1 - g)
-    else:
-        k = math.ceil(max_episode_length / horizon)
-        c2 = (1 - g**k) / (1 - g) if g < 1 else float(k)
-    lo, hi = min(0.0, r_min * c1 * c2), max(0.0, r_max * c1 * c2)
+    factor = return_factor(horizon, gamma1, gamma2, max_episode_length)
+    lo, hi = min(0.0, r_min * factor), max(0.0, r_max * factor)
     if hi <= lo:  # all rewards zero: any small non-empty support
         hi = lo + 1.0
     return float(lo), float(hi)

@@ -37,7 +37,7 @@ from deas_vla.data.rewards import REWARD_MODES, TERMINAL_RULES, Labels, label_re
 from deas_vla.errors import DeasError
 from deas_vla.losses import bellman_target, expectile_weights, q_loss, value_loss
 from deas_vla.metrics import auroc, calibration
-from deas_vla.support import SUPPORT_TYPES, data_centric_support, universal_support
+from deas_vla.support import SUPPORT_TYPES, data_centric_support, return_factor, universal_support
 
 
 def _f(default: Any, help: str, **kw: Any) -> Any:
@@ -247,9 +247,9 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
         support = universal_support(r_min, r_max, cfg.horizon, cfg.gamma1, cfg.gamma2, horizon_bound)
     else:
         # tails of time-limited episodes: assume the last recorded reward goes on for ever
-        c1 = (1 - cfg.gamma1**cfg.horizon) / (1 - cfg.gamma1) if cfg.gamma1 < 1 else float(cfg.horizon)
-        g = cfg.gamma2**cfg.horizon
-        tail = torch.from_numpy(labels.reward.astype(np.float32)) * (c1 / (1 - g) if g < 1 else c1 * longest)
+        unending = None if cfg.gamma2 < 1 else longest
+        factor = return_factor(cfg.horizon, cfg.gamma1, cfg.gamma2, unending)
+        tail = torch.from_numpy(labels.reward.astype(np.float32)) * factor
         support = data_centric_support(train.monte_carlo_returns(tail).numpy())
     return PreparedData(train, val, val_eps, labels, rollouts.episode_starts, fingerprint, stats, support)
 
