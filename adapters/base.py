@@ -67,7 +67,7 @@ class PolicyAdapter(ABC):
         """Where :meth:`embed` comes from (``{"source": "policy", "dim": D, ...}``), or ``None``."""
         return None
 
-    def proprio(self, obs: Any, key: str) -> torch.Tensor:
+    def state(self, obs: Any, key: str) -> torch.Tensor:
         """The robot state the critic reads: ``obs[key]`` as ``(B, P)`` (last step of a time axis).
 
         ``key`` may list several comma-separated keys (as ``--state-key`` does at training); their

@@ -152,10 +152,10 @@ class Gr00tAdapter(PolicyAdapter):
                 out[key] = value
         return out, 1, False
 
-    def proprio(self, obs: Any, key: str) -> torch.Tensor:
+    def state(self, obs: Any, key: str) -> torch.Tensor:
         keys = [k.strip() for k in key.split(",") if k.strip()]
         if isinstance(obs, Mapping) and keys and all(k in obs for k in keys):
-            return super().proprio(obs, key)
+            return super().state(obs, key)
         batch, _, _ = self._batched(obs)
         keys = self.state_keys or sorted(k for k in batch if k.startswith("state."))
         missing = [k for k in keys if k not in batch]

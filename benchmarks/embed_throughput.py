@@ -217,7 +217,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     e_t = torch.from_numpy(np.asarray(emb, dtype=np.float32))
     index = ChunkIndex(
         embedding=e_t,
-        proprio=torch.from_numpy(np.array(rollouts.state, dtype=np.float32)),
+        state=torch.from_numpy(np.array(rollouts.state, dtype=np.float32)),
         action=torch.from_numpy(np.array(rollouts.action, dtype=np.float32)),
         reward=rollouts.reward,
         episode_starts=rollouts.episode_starts,
@@ -231,7 +231,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     critic = Critic(
         CriticConfig(
             embedding_dim=enc.dim,
-            proprio_dim=rollouts.state_dim,
+            state_dim=rollouts.state_dim,
             action_dim=rollouts.action_dim,
             horizon=16,
             v_min=-10.0,

@@ -166,21 +166,21 @@ def bench_smolvla(device: str, repeats: int, scale: float) -> None:
 
 def bench_critic(repeats: int) -> None:
     cfg = CriticConfig(
-        embedding_dim=64, proprio_dim=9, action_dim=7, horizon=16, q_hidden=(512,) * 4, num_q=2
+        embedding_dim=64, state_dim=9, action_dim=7, horizon=16, q_hidden=(512,) * 4, num_q=2
     )
     critic = Critic(cfg).eval()
-    emb, proprio, chunks = torch.randn(1, 64), torch.randn(1, 9), torch.randn(1, 10, 16, 7)
+    emb, state, chunks = torch.randn(1, 64), torch.randn(1, 9), torch.randn(1, 10, 16, 7)
     threads = torch.get_num_threads()
     for n in sorted({1, threads}):
         torch.set_num_threads(n)
         times = []
         for _ in range(max(repeats, 300)):
             t0 = time.perf_counter()
-            critic.score(emb, proprio, chunks)
+            critic.score(emb, state, chunks)
             times.append(time.perf_counter() - t0)
         times = sorted(times[20:])
         print(
-            f"Critic score of 10 chunks (2 Q heads x 4 x 512, embedding 64, proprio 9, H 16, A 7), CPU, {n} "
+            f"Critic score of 10 chunks (2 Q heads x 4 x 512, embedding 64, state 9, H 16, A 7), CPU, {n} "
             f"thread(s): median {statistics.median(times) * 1e3:.3f} ms, min {times[0] * 1e3:.3f} ms"
         )
     torch.set_num_threads(threads)

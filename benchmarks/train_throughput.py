@@ -113,7 +113,7 @@ def end_to_end(steps: int, batch_size: int, emb_dim: int) -> tuple[float, float]
         ours = [r["samples_per_s"] for r in rows if "samples_per_s" in r][-1]
     # the same critic and optimiser on one batch of pre-made tensors: no data pipeline at all
     torch.manual_seed(0)
-    critic = Critic(CriticConfig(embedding_dim=emb_dim, proprio_dim=P, action_dim=A, horizon=H, v_min=-60, v_max=0))
+    critic = Critic(CriticConfig(embedding_dim=emb_dim, state_dim=P, action_dim=A, horizon=H, v_min=-60, v_max=0))
     learner = Learner(critic, 0.7)
     opt = torch.optim.AdamW([p for p in learner.parameters() if p.requires_grad], lr=3e-4)
     from deas_vla.data.chunks import ChunkBatch

@@ -35,7 +35,7 @@ class CriticConfig:
     """
 
     embedding_dim: int
-    proprio_dim: int
+    state_dim: int
     action_dim: int
     horizon: int = 16
     q_hidden: tuple[int, ...] = (512, 512, 512, 512)
@@ -55,7 +55,7 @@ class CriticConfig:
         self.v_hidden = tuple(int(h) for h in self.v_hidden)
         checks = {
             "embedding_dim": self.embedding_dim >= 0,
-            "proprio_dim": self.proprio_dim >= 0,
+            "state_dim": self.state_dim >= 0,
             "action_dim": self.action_dim >= 1,
             "horizon": self.horizon >= 1,
             "num_q": self.num_q >= 1,
@@ -140,11 +140,11 @@ class Critic(nn.Module):
         c = config
         self.hl = HLGauss(c.v_min, c.v_max, c.num_bins, c.sigma_ratio)
         chunk_dim = c.horizon * c.action_dim
-        self.q = EnsembleMLP(c.num_q, [c.embedding_dim, c.proprio_dim, chunk_dim], c.q_hidden, c.num_bins)
-        self.v = EnsembleMLP(1, [c.embedding_dim, c.proprio_dim], c.v_hidden, c.num_bins)
+        self.q = EnsembleMLP(c.num_q, [c.embedding_dim, c.state_dim, chunk_dim], c.q_hidden, c.num_bins)
+        self.v = EnsembleMLP(1, [c.embedding_dim, c.state_dim], c.v_hidden, c.num_bins)
         for name, dim in (
             ("embedding", c.embedding_dim),
-            ("proprio", c.proprio_dim),
+            ("state", c.state_dim),
             ("action", c.action_dim),
         ):
             self.register_buffer(f"{name}_mean", torch.zeros(dim))
@@ -152,7 +152,7 @@ class Critic(nn.Module):
 
     # ---- normalisation -------------------------------------------------------------------------
     def set_normalization(self, name: str, mean: torch.Tensor, std: torch.Tensor) -> None:
-        """Store dataset statistics for ``name`` in ``{"embedding", "proprio", "action"}`` (``(D,)`` each)."""
+        """Store dataset statistics for ``name`` in ``{"embedding", "state", "action"}`` (``(D,)`` each)."""
         buf_mean, buf_std = getattr(self, f"{name}_mean"), getattr(self, f"{name}_std")
         mean, std = torch.as_tensor(mean, dtype=torch.float32), torch.as_tensor(std, dtype=torch.float32)
         if mean.shape != buf_mean.shape or std.shape != buf_std.shape:
@@ -165,12 +165,12 @@ class Critic(nn.Module):
         buf_std.copy_(torch.where(constant, torch.ones_like(std), std))
 
     def _state_parts(
-        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None, batch: int | None = None
+        self, embedding: torch.Tensor | None, state: torch.Tensor | None, batch: int | None = None
     ) -> list[torch.Tensor]:
         c = self.config
         dev = self.embedding_mean.device
         sizes = {
-            name: x.shape[0] for name, x in (("embedding", embedding), ("proprio", proprio)) if x is not None
+            name: x.shape[0] for name, x in (("embedding", embedding), ("state", state)) if x is not None
         }
         if batch is not None:
             sizes["chunks"] = batch
@@ -178,12 +178,12 @@ class Critic(nn.Module):
             raise DeasError(f"critic inputs disagree on the batch size B: {sizes}")
         b = next(iter(sizes.values()), 1)
         e = torch.zeros(b, 0, device=dev) if embedding is None else embedding.to(dev, torch.float32)
-        p = torch.zeros(b, 0, device=dev) if proprio is None else proprio.to(dev, torch.float32)
-        for x, dim, name in ((e, c.embedding_dim, "embedding"), (p, c.proprio_dim, "proprio")):
+        p = torch.zeros(b, 0, device=dev) if state is None else state.to(dev, torch.float32)
+        for x, dim, name in ((e, c.embedding_dim, "embedding"), (p, c.state_dim, "state")):
             if x.ndim != 2 or x.shape[1] != dim:
                 raise DeasError(f"critic expects {name} of shape (B, {dim}), got {tuple(x.shape)}")
         e = (e - self.embedding_mean) / self.embedding_std
-        p = (p - self.proprio_mean) / self.proprio_std
+        p = (p - self.state_mean) / self.state_std
         return [e.unsqueeze(1), p.unsqueeze(1)]
 
     def _chunk_part(self, chunks: torch.Tensor) -> torch.Tensor:
@@ -199,31 +199,31 @@ class Critic(nn.Module):
     def q_logits(
         self,
         embedding: torch.Tensor | None,
-        proprio: torch.Tensor | None,
+        state: torch.Tensor | None,
         chunks: torch.Tensor,
         net: EnsembleMLP | None = None,
     ) -> torch.Tensor:
         """``(B, De), (B, Dp), (B, N, H, A) -> (E, B, N, m)`` logits; ``net`` swaps in a target copy of ``q``."""
         action = self._chunk_part(chunks)
-        parts = [*self._state_parts(embedding, proprio, batch=action.shape[0]), action]
+        parts = [*self._state_parts(embedding, state, batch=action.shape[0]), action]
         return (net or self.q)(parts)
 
-    def v_logits(self, embedding: torch.Tensor | None, proprio: torch.Tensor | None) -> torch.Tensor:
+    def v_logits(self, embedding: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
         """``(B, De), (B, Dp) -> (B, m)`` logits of V."""
-        return self.v(self._state_parts(embedding, proprio))[0, :, 0]
+        return self.v(self._state_parts(embedding, state))[0, :, 0]
 
     # ---- inference ----------------------------------------------------------------------------
     @torch.no_grad()
     def score(
-        self, embedding: torch.Tensor | None, proprio: torch.Tensor | None, chunks: torch.Tensor
+        self, embedding: torch.Tensor | None, state: torch.Tensor | None, chunks: torch.Tensor
     ) -> torch.Tensor:
         """Q of each candidate chunk as the minimum over heads: ``(B, De), (B, Dp), (B, N, H, A) -> (B, N)``."""
-        return self.hl.to_value(self.q_logits(embedding, proprio, chunks)).amin(0)
+        return self.hl.to_value(self.q_logits(embedding, state, chunks)).amin(0)
 
     @torch.no_grad()
-    def value(self, embedding: torch.Tensor | None, proprio: torch.Tensor | None) -> torch.Tensor:
+    def value(self, embedding: torch.Tensor | None, state: torch.Tensor | None) -> torch.Tensor:
         """V(s): ``(B, De), (B, Dp) -> (B,)``."""
-        return self.hl.to_value(self.v_logits(embedding, proprio))
+        return self.hl.to_value(self.v_logits(embedding, state))
 
     # ---- persistence --------------------------------------------------------------------------
     def save_pretrained(self, directory: str | os.PathLike) -> Path:

@@ -231,14 +231,14 @@ class ValueGuidedSampler:
             raise DeasError(f"embedding has shape {tuple(emb.shape)}, the critic expects ({batch}, {dim})")
         return emb
 
-    def _proprio(self, obs: Any, batch: int) -> torch.Tensor:
+    def _state(self, obs: Any, batch: int) -> torch.Tensor:
         cfg = self.critic.config
-        if cfg.proprio_dim == 0:
+        if cfg.state_dim == 0:
             return torch.zeros(batch, 0)
-        p = self.adapter.proprio(obs, cfg.state_key)
-        if p.shape != (batch, cfg.proprio_dim):
+        p = self.adapter.state(obs, cfg.state_key)
+        if p.shape != (batch, cfg.state_dim):
             raise DeasError(
-                f"proprioception {cfg.state_key!r} has shape {tuple(p.shape)}, the critic expects ({batch}, {cfg.proprio_dim})"
+                f"proprioception {cfg.state_key!r} has shape {tuple(p.shape)}, the critic expects ({batch}, {cfg.state_dim})"
             )
         return p
 
@@ -271,7 +271,7 @@ class ValueGuidedSampler:
                 f"{self.adapter.name} embedding has shape {tuple(emb.shape)}, the critic expects "
                 f"({b}, {self.critic.config.embedding_dim})"
             )
-        proprio = self._proprio(obs, b)
+        state = self._state(obs, b)
         if self.n > 1 and not self._warned_identical:
             spread = (candidates - candidates[:, :1]).abs().amax()
             if spread <= 1e-6 * max(1.0, float(candidates.abs().amax())):
@@ -282,7 +282,7 @@ class ValueGuidedSampler:
                     RuntimeWarning,
                     stacklevel=2,
                 )
-        scores = self.critic.score(emb, proprio, candidates).float()
+        scores = self.critic.score(emb, state, candidates).float()
         index = self._select(scores).to(candidates.device)
         chunk = candidates[torch.arange(b, device=candidates.device), index]
         return SampleResult(chunk=chunk, candidates=candidates, scores=scores, index=index)

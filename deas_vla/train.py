@@ -217,7 +217,7 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
     )
     common = dict(
         embedding=e_t,
-        proprio=p_t,
+        state=p_t,
         action=a_t,
         reward=labels.reward,
         episode_starts=rollouts.episode_starts,
@@ -235,7 +235,7 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
 
     train_rows = torch.from_numpy(np.flatnonzero(np.isin(rollouts.episode_ids(), train_eps)))
     stats = {
-        name: _mean_std(x, train_rows) for name, x in (("embedding", e_t), ("proprio", p_t), ("action", a_t))
+        name: _mean_std(x, train_rows) for name, x in (("embedding", e_t), ("state", p_t), ("action", a_t))
     }
 
     if cfg.v_min is not None:
@@ -268,18 +268,18 @@ class Learner(nn.Module):
         c, hl = self.critic, self.critic.hl
         chunks = b.chunks.unsqueeze(1)
         with torch.no_grad():
-            tq_logits = c.q_logits(b.embedding, b.proprio, chunks, net=self.target_q)[:, :, 0]  # (E, B, m)
+            tq_logits = c.q_logits(b.embedding, b.state, chunks, net=self.target_q)[:, :, 0]  # (E, B, m)
             tq = hl.to_value(tq_logits)  # (E, B)
             lower = tq.argmin(0)  # (B,)
             batch = torch.arange(tq.shape[1], device=tq.device)
             tq_min, tq_min_logits = tq[lower, batch], tq_logits[lower, batch]
-            next_v = hl.to_value(c.v_logits(b.next_embedding, b.next_proprio))
+            next_v = hl.to_value(c.v_logits(b.next_embedding, b.next_state))
             y = bellman_target(b.chunk_return, b.discount, next_v)
             target_probs = hl.to_probs(y)
-        v_logits = c.v_logits(b.embedding, b.proprio)
+        v_logits = c.v_logits(b.embedding, b.state)
         v = hl.to_value(v_logits).detach()
         loss_v = value_loss(v_logits, tq_min_logits, expectile_weights(tq_min, v, self.expectile))
-        q_logits = c.q_logits(b.embedding, b.proprio, chunks)[:, :, 0]
+        q_logits = c.q_logits(b.embedding, b.state, chunks)[:, :, 0]
         loss_q = q_loss(q_logits, target_probs)
         stats = {
             "loss/v": loss_v.detach(),
@@ -305,17 +305,17 @@ def evaluate(critic: Critic, data: PreparedData, batch: int = 4096) -> dict[str,
     idx = data.val
     dev = critic.embedding_mean.device
     starts = torch.from_numpy(data.episode_starts[data.val_episodes])
-    v0 = critic.value(idx.embedding[starts].to(dev), idx.proprio[starts].to(dev)).cpu().numpy()
+    v0 = critic.value(idx.embedding[starts].to(dev), idx.state[starts].to(dev)).cpu().numpy()
     success = data.labels.success[data.val_episodes]
     # V at every frame, for the bootstrap of time-limited tails
     v_all = torch.zeros(idx.embedding.shape[0])
     rows = torch.unique(idx.next_rows)
     for part in rows.split(batch):
-        v_all[part] = critic.value(idx.embedding[part].to(dev), idx.proprio[part].to(dev)).cpu()
+        v_all[part] = critic.value(idx.embedding[part].to(dev), idx.state[part].to(dev)).cpu()
     mc = idx.monte_carlo_returns(v_all).numpy()
     q = np.concatenate(
         [
-            critic.score(b.embedding.to(dev), b.proprio.to(dev), b.chunks.unsqueeze(1).to(dev))[:, 0]
+            critic.score(b.embedding.to(dev), b.state.to(dev), b.chunks.unsqueeze(1).to(dev))[:, 0]
             .cpu()
             .numpy()
             for b in (idx.gather(p) for p in torch.arange(len(idx)).split(batch))
@@ -417,7 +417,7 @@ def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
     fp, emb_dim = data.fingerprint, data.train.embedding.shape[1]
     critic_cfg = CriticConfig(
         embedding_dim=emb_dim,
-        proprio_dim=data.train.proprio.shape[1],
+        state_dim=data.train.state.shape[1],
         action_dim=data.train.action.shape[1],
         horizon=cfg.horizon,
         q_hidden=cfg.q_hidden,

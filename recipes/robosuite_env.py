@@ -199,7 +199,7 @@ class RobosuiteEnv:
         """LeRobot dataset features of what :func:`run_episode` records for this task."""
         obs = self.lerobot_obs() if self.raw else self.reset(0)
         feats: dict[str, dict] = {
-            STATE_KEY: {"dtype": "float32", "shape": (obs[STATE_KEY].shape[0],), "names": proprio_names()},
+            STATE_KEY: {"dtype": "float32", "shape": (obs[STATE_KEY].shape[0],), "names": state_names()},
             ENV_STATE_KEY: {"dtype": "float32", "shape": (obs[ENV_STATE_KEY].shape[0],), "names": None},
             "action": {"dtype": "float32", "shape": (self.action_dim,), "names": None},
             "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
@@ -230,14 +230,14 @@ class RobosuiteEnv:
         self.env.close()
 
 
-def proprio_names() -> list[str]:
+def state_names() -> list[str]:
     names: list[str] = []
     for part, _, dim in PROPRIO_PARTS:
         names += [f"{part}_{i}" for i in range(dim)]
     return names
 
 
-def _proprio(raw: dict[str, np.ndarray]) -> np.ndarray:
+def _state(raw: dict[str, np.ndarray]) -> np.ndarray:
     return np.concatenate([np.asarray(raw[key], dtype=np.float32).reshape(-1) for _, key, _ in PROPRIO_PARTS])
 
 
@@ -253,7 +253,7 @@ def lerobot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task:
             "robosuite observation has no 'object-state': create the env with use_object_obs=True"
         )
     obs: dict[str, Any] = {
-        STATE_KEY: _proprio(raw),
+        STATE_KEY: _state(raw),
         ENV_STATE_KEY: np.asarray(raw["object-state"], dtype=np.float32).reshape(-1),
         TASK_KEY: task,
     }

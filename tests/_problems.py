@@ -18,7 +18,7 @@ def countdown_rollouts(
 ) -> Rollouts:
     """Episodes that succeed after a random number of steps, whatever the actions.
 
-    The proprio is the number of steps left before success, so with the ``success-cost`` reward
+    The state is the number of steps left before success, so with the ``success-cost`` reward
     (-1 per step until success, terminal there) the true value of any chunk from a state with
     ``n`` cost steps left is ``dual_discounted(-ones(n))``.
     """

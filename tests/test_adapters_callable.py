@@ -54,13 +54,13 @@ def test_bad_outputs_are_refused():
     with pytest.raises(DeasError, match="has no backbone embedding"):
         CallableAdapter(lambda obs, n: torch.zeros(n, 2, 2)).embed({})
     with pytest.raises(DeasError, match="expected a dict holding 'observation.state'"):
-        CallableAdapter(lambda obs, n: torch.zeros(n, 2, 2)).proprio(torch.zeros(3), "observation.state")
+        CallableAdapter(lambda obs, n: torch.zeros(n, 2, 2)).state(torch.zeros(3), "observation.state")
 
 
 def test_end_to_end_with_a_sampler():
     torch.manual_seed(0)
     critic = Critic(
-        CriticConfig(embedding_dim=0, proprio_dim=2, action_dim=2, horizon=4, q_hidden=(16,), v_hidden=(8,))
+        CriticConfig(embedding_dim=0, state_dim=2, action_dim=2, horizon=4, q_hidden=(16,), v_hidden=(8,))
     )
     sampler = ValueGuidedSampler(lambda obs, n: torch.randn(n, 6, 2), critic, n=4, generator=0)
     obs = {"observation.state": torch.tensor([0.5, -0.5])}  # unbatched state becomes (1, 2)

@@ -26,11 +26,11 @@ def policy():
     return TinyGr00tPolicy()
 
 
-def make_critic(fingerprint=None, horizon=4, proprio_dim=4):
+def make_critic(fingerprint=None, horizon=4, state_dim=4):
     torch.manual_seed(0)
     cfg = CriticConfig(
         embedding_dim=fingerprint["dim"] if fingerprint else 0,
-        proprio_dim=proprio_dim,
+        state_dim=state_dim,
         action_dim=4,
         horizon=horizon,
         q_hidden=(32,),
@@ -113,7 +113,7 @@ def test_sampler_get_action_and_proprio_on_unbatched_obs(policy):
     )
     expected_state = np.concatenate([obs["state.arm"][-1], obs["state.gripper"][-1]])
     np.testing.assert_allclose(
-        sampler.adapter.proprio(obs, "observation.state")[0].numpy(), expected_state, rtol=1e-6
+        sampler.adapter.state(obs, "observation.state")[0].numpy(), expected_state, rtol=1e-6
     )
     batched = sampler.get_action(gr00t_obs(2))
     assert batched["action.arm"].shape == (2, 4, 3)
@@ -130,7 +130,7 @@ def test_stated_part_order_is_used_both_ways(policy):
     parts = adapter.split_actions(chunks[:, 0], obs)
     np.testing.assert_allclose(parts["action.arm"], default[:, 0, :, :3].numpy(), rtol=1e-6)
     np.testing.assert_allclose(
-        adapter.proprio(obs, "observation.state")[0, 0].numpy(), obs["state.gripper"][0, -1, 0]
+        adapter.state(obs, "observation.state")[0, 0].numpy(), obs["state.gripper"][0, -1, 0]
     )
 
 
@@ -157,7 +157,7 @@ def test_bad_gr00t_inputs(policy):
         adapter.sample_chunks(obs, 2)
     with pytest.raises(DeasError, match="action dim 4 but the critic was trained on action dim 5"):
         sampler = ValueGuidedSampler(
-            policy, Critic(CriticConfig(embedding_dim=0, proprio_dim=4, action_dim=5, horizon=4))
+            policy, Critic(CriticConfig(embedding_dim=0, state_dim=4, action_dim=5, horizon=4))
         )
         sampler.sample(gr00t_obs(1))
     with pytest.raises(DeasError, match="chunks of 6 steps, shorter than the critic's horizon H = 8"):

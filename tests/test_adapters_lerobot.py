@@ -27,12 +27,12 @@ def gen(seed: int = 0) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def make_critic(action_dim: int, horizon: int, proprio_dim: int, fingerprint: dict | None = None) -> Critic:
+def make_critic(action_dim: int, horizon: int, state_dim: int, fingerprint: dict | None = None) -> Critic:
     torch.manual_seed(0)
     dim = fingerprint["dim"] if fingerprint else 0
     cfg = CriticConfig(
         embedding_dim=dim,
-        proprio_dim=proprio_dim,
+        state_dim=state_dim,
         action_dim=action_dim,
         horizon=horizon,
         q_hidden=(32, 32),

@@ -35,7 +35,7 @@ def _train(dataset, out, *extra):
 def test_train_on_lerobot_written_v3(lerobot_v3_dataset, tmp_path):
     root, episodes = lerobot_v3_dataset
     critic = _train(root, tmp_path / "c", "--val-fraction", "0.4")
-    assert (critic.config.proprio_dim, critic.config.action_dim, critic.config.horizon) == (4, 3, 4)
+    assert (critic.config.state_dim, critic.config.action_dim, critic.config.horizon) == (4, 3, 4)
     assert critic.config.embedding_fingerprint is None
     assert critic.config.metadata["reward"] == "success-cost"
     # the action statistics in the checkpoint are those of the training episodes' frames
@@ -47,7 +47,7 @@ def test_train_on_lerobot_written_v3(lerobot_v3_dataset, tmp_path):
 def test_train_on_v21_modality_parts_and_hdf5(lerobot_v21_dataset, robomimic_hdf5, tmp_path):
     root, _ = lerobot_v21_dataset
     critic = _train(root, tmp_path / "v21", "--state-key", "state.eef_pos", "--val-fraction", "0")
-    assert critic.config.proprio_dim == 3
+    assert critic.config.state_dim == 3
     path, _ = robomimic_hdf5
     critic = _train(path, tmp_path / "h5", "--val-fraction", "0")
     assert critic.config.action_dim == 7

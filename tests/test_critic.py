@@ -10,7 +10,7 @@ def _critic(**kw) -> Critic:
     torch.manual_seed(0)
     cfg = dict(
         embedding_dim=6,
-        proprio_dim=3,
+        state_dim=3,
         action_dim=2,
         horizon=4,
         q_hidden=(32, 32),
@@ -87,7 +87,7 @@ def test_from_pretrained_errors_name_the_file(tmp_path):
 
 def test_invalid_config_is_rejected():
     with pytest.raises(DeasError, match="action_dim"):
-        CriticConfig(embedding_dim=1, proprio_dim=1, action_dim=0)
+        CriticConfig(embedding_dim=1, state_dim=1, action_dim=0)
 
 
 def test_batch_size_disagreement_is_a_clear_error():
@@ -96,14 +96,14 @@ def test_batch_size_disagreement_is_a_clear_error():
         c.score(torch.randn(2, 6), torch.randn(4, 3), torch.randn(4, 3, 4, 2))
     with pytest.raises(DeasError, match="disagree on the batch size"):
         c.score(torch.randn(4, 6), torch.randn(4, 3), torch.randn(5, 3, 4, 2))
-    state_free = _critic(embedding_dim=0, proprio_dim=0)
+    state_free = _critic(embedding_dim=0, state_dim=0)
     assert state_free.score(None, None, torch.randn(3, 2, 4, 2)).shape == (3, 2)
 
 
 def test_constant_training_column_does_not_amplify_inference_noise():
     c = _critic()
-    c.set_normalization("proprio", torch.tensor([0.0, 5.0, 1.0]), torch.tensor([1.0, 0.0, 1e-7]))
-    assert c.proprio_std.tolist() == [1.0, 1.0, 1.0]
+    c.set_normalization("state", torch.tensor([0.0, 5.0, 1.0]), torch.tensor([1.0, 0.0, 1e-7]))
+    assert c.state_std.tolist() == [1.0, 1.0, 1.0]
 
 
 def test_unexpected_tensors_in_the_weights_file_are_named(tmp_path):

@@ -475,7 +475,7 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     critic = Critic(
         CriticConfig(
             embedding_dim=10,
-            proprio_dim=9,
+            state_dim=9,
             action_dim=7,
             q_hidden=(16,),
             v_hidden=(16,),

@@ -22,7 +22,7 @@ def make_critic(
     torch.manual_seed(0)
     cfg = CriticConfig(
         embedding_dim=embedding_dim,
-        proprio_dim=P,
+        state_dim=P,
         action_dim=action_dim,
         horizon=horizon,
         q_hidden=(32, 32),
@@ -349,7 +349,7 @@ def test_several_state_keys_are_concatenated_in_training_order():
     torch.manual_seed(0)
     cfg = CriticConfig(
         embedding_dim=0,
-        proprio_dim=P,
+        state_dim=P,
         action_dim=A,
         horizon=H,
         q_hidden=(16,),
@@ -359,7 +359,7 @@ def test_several_state_keys_are_concatenated_in_training_order():
     critic = Critic(cfg).eval()
     obs = {"observation.state": torch.randn(2, P - 2), "gripper": torch.randn(2, 2)}
     res = ValueGuidedSampler(noisy_policy(), critic, n=3, generator=0).sample(obs)
-    proprio = torch.cat([obs["observation.state"], obs["gripper"]], -1)
-    torch.testing.assert_close(res.scores, critic.score(None, proprio, res.candidates))
+    state = torch.cat([obs["observation.state"], obs["gripper"]], -1)
+    torch.testing.assert_close(res.scores, critic.score(None, state, res.candidates))
     with pytest.raises(DeasError, match=r"no key\(s\) \['gripper'\]"):
         ValueGuidedSampler(noisy_policy(), critic, n=3).sample({"observation.state": torch.randn(2, P - 2)})

@@ -41,9 +41,9 @@ def test_critic_learns_closed_form_chunk_values(tmp_path):
     )
     critic = Critic.from_pretrained(train_critic(cfg, r))
     b = prepare_data(cfg, r).train.gather(torch.arange(866))
-    true = torch.tensor([dual_discounted(-np.ones(int(n)), H, 0.9, 0.99) for n in b.proprio[:, 0]])
-    q = critic.score(None, b.proprio, b.chunks[:, None])[:, 0]
-    v = critic.value(None, b.proprio)
+    true = torch.tensor([dual_discounted(-np.ones(int(n)), H, 0.9, 0.99) for n in b.state[:, 0]])
+    q = critic.score(None, b.state, b.chunks[:, None])[:, 0]
+    v = critic.value(None, b.state)
     width = critic.config.v_max - critic.config.v_min
     assert width == pytest.approx(24.40, abs=0.01)
     assert (q - true).abs().mean() < 0.01 * width and (q - true).abs().max() < 0.05 * width

@@ -24,12 +24,12 @@ class ChunkBatch:
     """One training batch; shapes ``(B, De)``, ``(B, Dp)``, ``(B, H, A)``, ``(B,)``..."""
 
     embedding: torch.Tensor
-    proprio: torch.Tensor
+    state: torch.Tensor
     chunks: torch.Tensor
     chunk_return: torch.Tensor
     discount: torch.Tensor
     next_embedding: torch.Tensor
-    next_proprio: torch.Tensor
+    next_state: torch.Tensor
 
     def to(self, device: torch.device | str) -> ChunkBatch:
         return ChunkBatch(**{k: v.to(device, non_blocking=True) for k, v in self.__dict__.items()})
@@ -40,7 +40,7 @@ class ChunkIndex:
 
     Args:
         embedding: ``(T, De)`` float32 (``De`` may be 0), shared by all indices of a dataset.
-        proprio: ``(T, Dp)`` float32.
+        state: ``(T, Dp)`` float32.
         action: ``(T, A)`` float32.
         reward: ``(T,)`` float32 labelled rewards.
         episode_starts, episode_lengths: ``(E,)`` int64.
@@ -52,7 +52,7 @@ class ChunkIndex:
     def __init__(
         self,
         embedding: torch.Tensor,
-        proprio: torch.Tensor,
+        state: torch.Tensor,
         action: torch.Tensor,
         reward: np.ndarray,
         episode_starts: np.ndarray,
@@ -63,7 +63,7 @@ class ChunkIndex:
         gamma1: float,
         gamma2: float,
     ) -> None:
-        self.embedding, self.proprio, self.action = embedding, proprio, action
+        self.embedding, self.state, self.action = embedding, state, action
         self.horizon = h = int(horizon)
         starts, lengths, term = episode_starts[episodes], episode_lengths[episodes], terminal[episodes]
         # per episode: terminal -> T starts, truncated -> max(T - H, 0) starts
@@ -100,12 +100,12 @@ class ChunkIndex:
         act_rows = torch.minimum(rows[:, None] + self._steps, self.last_rows[idx][:, None])
         return ChunkBatch(
             embedding=self.embedding[rows],
-            proprio=self.proprio[rows],
+            state=self.state[rows],
             chunks=self.action[act_rows],
             chunk_return=self.chunk_return[idx],
             discount=self.discount[idx],
             next_embedding=self.embedding[nxt],
-            next_proprio=self.proprio[nxt],
+            next_state=self.state[nxt],
         )
 
     def sample(self, batch_size: int, generator: torch.Generator) -> ChunkBatch:

@@ -172,7 +172,7 @@ def add_key_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--state-key",
         default=DEFAULT_STATE_KEY,
-        help='proprio key(s), comma-separated, e.g. "state.eef_pos,state.gripper_qpos"; "" for none',
+        help='state key(s), comma-separated, e.g. "state.eef_pos,state.gripper_qpos"; "" for none',
     )
     parser.add_argument("--embedding-key", default=None, help="precomputed embedding column (optional)")
     parser.add_argument("--reward-key", default=DEFAULT_REWARD_KEY, help="per-frame reward")
