@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("transformers")  # the tiny GR00T model uses transformers' BatchFeature, as GR00T does
 
 import torch  # noqa: E402
-from _tiny_models import TinyGr00tClient, TinyGr00tPolicy, gr00t_obs  # noqa: E402
+from tests.fixtures.tiny_models import TinyGr00tClient, TinyGr00tPolicy, gr00t_obs  # noqa: E402
 
 from deas_vla import Critic, CriticConfig, DeasError, ValueGuidedSampler  # noqa: E402
 from deas_vla.adapters import as_adapter  # noqa: E402

@@ -9,9 +9,10 @@ import pytest
 pytest.importorskip("lerobot")
 pytest.importorskip("transformers")
 pytest.importorskip("diffusers")
+pytestmark = [pytest.mark.lerobot]
 
 import torch  # noqa: E402
-from _tiny_models import lerobot_obs, make_act, make_diffusion, make_smolvla, write_tiny_smolvlm  # noqa: E402
+from tests.fixtures.tiny_models import lerobot_obs, make_act, make_diffusion, make_smolvla, write_tiny_smolvlm  # noqa: E402
 
 from deas_vla import Critic, CriticConfig, DeasError, ValueGuidedSampler  # noqa: E402
 from deas_vla.adapters import as_adapter  # noqa: E402

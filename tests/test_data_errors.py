@@ -11,7 +11,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from conftest import make_episodes, make_hdf5_episodes, write_lerobot_v21, write_robomimic_hdf5
+from tests.fixtures.datasets import make_episodes, make_hdf5_episodes, write_lerobot_v21, write_robomimic_hdf5
 
 from deas_vla.cli import main
 from deas_vla.data.synthetic import write_synthetic_lerobot_v3

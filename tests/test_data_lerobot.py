@@ -137,7 +137,7 @@ def test_v21_reader_with_modality_parts(lerobot_v21_dataset):
 
 
 def test_v21_without_reward_column_reads_reward_as_none(tmp_path):
-    from conftest import make_episodes, write_lerobot_v21
+    from tests.fixtures.datasets import make_episodes, write_lerobot_v21
 
     root = write_lerobot_v21(tmp_path / "noreward", make_episodes(3), with_reward=False, modality=None)
     r = load_rollouts(root)

@@ -14,6 +14,7 @@ import torch
 pytest.importorskip("transformers")
 pytest.importorskip("av")
 pytest.importorskip("lerobot")
+pytestmark = [pytest.mark.lerobot]
 
 from test_embeddings import (  # noqa: E402
     FRONT,

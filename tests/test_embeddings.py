@@ -440,7 +440,7 @@ def test_image_columns_decode_exactly(tmp_path: Path) -> None:
 
 def test_v21_per_episode_videos(tmp_path: Path) -> None:
     import av
-    from conftest import make_episodes, write_lerobot_v21
+    from tests.fixtures.datasets import make_episodes, write_lerobot_v21
 
     from deas_vla.embeddings.video import LeRobotFrames
 
@@ -493,7 +493,7 @@ def test_missing_unreadable_videos_and_unknown_cameras(video_dataset, tmp_path: 
 def test_policy_encoder_gives_the_features_of_the_control_loop(tmp_path: Path) -> None:
     """A Diffusion policy (n_obs_steps = 2): cached rows equal what its adapter embeds step by step."""
     pytest.importorskip("lerobot")
-    from _tiny_models import make_diffusion
+    from tests.fixtures.tiny_models import make_diffusion
 
     from deas_vla.data.load import load_rollouts
     from deas_vla.embeddings.cache import load_embedding_cache, write_embedding_cache

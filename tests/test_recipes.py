@@ -13,6 +13,7 @@ import pytest
 
 pytest.importorskip("robosuite")
 pytest.importorskip("lerobot")
+pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes import robocasa as rc  # noqa: E402

@@ -3,7 +3,7 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from _problems import dual_discounted
+from tests.fixtures.problems import dual_discounted
 
 from deas_vla import DeasError
 from deas_vla.data.chunks import ChunkIndex

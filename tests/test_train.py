@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from _problems import countdown_rollouts, dual_discounted
+from tests.fixtures.problems import countdown_rollouts, dual_discounted
 from safetensors.torch import load_file
 
 from deas_vla import Critic
 from deas_vla.train import TrainConfig, prepare_data, train_critic
 
-TESTS = Path(__file__).parent
+REPO = Path(__file__).parent.parent
 H = 8
 SMALL = dict(
     horizon=H,
@@ -51,10 +51,9 @@ def test_critic_learns_closed_form_chunk_values(tmp_path):
 
 
 _SCRIPT = """
-import sys, torch
-sys.path.insert(0, {tests!r})
+import torch
 torch.set_num_threads(1)
-from _problems import countdown_rollouts
+from tests.fixtures.problems import countdown_rollouts
 from deas_vla.train import TrainConfig, train_critic
 cfg = TrainConfig(output={out!r}, steps={steps}, save_every=20, eval_every=40, val_fraction=0.2, resume={resume},
                   **{small!r})
@@ -63,8 +62,8 @@ train_critic(cfg, countdown_rollouts(num_episodes=30, max_len=30))
 
 
 def _run(out: Path, steps: int, resume: bool, kill_after_checkpoint: bool = False) -> None:
-    code = _SCRIPT.format(tests=str(TESTS), out=str(out), steps=steps, resume=resume, small=SMALL)
-    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    code = _SCRIPT.format(out=str(out), steps=steps, resume=resume, small=SMALL)
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     if kill_after_checkpoint:
         # killed right after the second checkpoint appears: mid-training, 80 steps before the end
         deadline = time.time() + 120
