@@ -16,7 +16,13 @@ pytest.importorskip("av")
 pytest.importorskip("lerobot")
 pytestmark = [pytest.mark.lerobot]
 
-from test_embeddings import (  # noqa: E402
+from deas_vla.cli import main  # noqa: E402
+from deas_vla.data.load import load_rollouts  # noqa: E402
+from deas_vla.embeddings import encoder_from_spec, load_embedding_cache, write_embedding_cache  # noqa: E402
+from deas_vla.embeddings.base import Encoder  # noqa: E402
+from deas_vla.embeddings.hf import HFEncoder  # noqa: E402
+from deas_vla.errors import DeasError  # noqa: E402
+from tests.test_embeddings import (  # noqa: E402
     FRONT,
     WRIST,
     episode_frames,
@@ -25,13 +31,6 @@ from test_embeddings import (  # noqa: E402
     write_camera_dataset,
     write_tiny_idefics3,
 )
-
-from deas_vla.cli import main  # noqa: E402
-from deas_vla.data.load import load_rollouts  # noqa: E402
-from deas_vla.embeddings import encoder_from_spec, load_embedding_cache, write_embedding_cache  # noqa: E402
-from deas_vla.embeddings.base import Encoder  # noqa: E402
-from deas_vla.embeddings.hf import HFEncoder  # noqa: E402
-from deas_vla.errors import DeasError  # noqa: E402
 
 
 class Counting(Encoder):

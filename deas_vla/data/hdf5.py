@@ -27,7 +27,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from deas_vla.data.episodes import Rollouts
-from deas_vla.data.load import (
+from deas_vla.data.keys import (
     DEFAULT_ACTION_KEY,
     DEFAULT_DONE_KEY,
     DEFAULT_REWARD_KEY,
@@ -42,7 +42,7 @@ from deas_vla.errors import DeasError
 if TYPE_CHECKING:
     import h5py
 
-    from deas_vla.data.load import KeySpec
+    from deas_vla.data.keys import KeySpec
 
 DEFAULT_STATE_OBS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 _LAYOUT = "data/demo_<i>/{actions, obs/*, rewards, dones}"

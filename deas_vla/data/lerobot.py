@@ -32,11 +32,11 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from deas_vla.data.episodes import Rollouts
-from deas_vla.data.load import FLAGS, check_finite, read_info, split_keys
+from deas_vla.data.keys import FLAGS, check_finite, split_keys
 from deas_vla.errors import DeasError
 
 if TYPE_CHECKING:
-    from deas_vla.data.load import KeySpec
+    from deas_vla.data.keys import KeySpec
 
 _MATRIX_ROLES = ("action", "state", "embedding")
 _SCALAR_ROLES = ("reward", "success", "done")
@@ -220,6 +220,20 @@ def list_lerobot_keys(root: Path) -> dict[str, dict]:
 
 
 # ----------------------------------------------------------------------------------- metadata
+
+
+def read_info(root: Path) -> dict:
+    """``meta/info.json`` of a LeRobot folder as a dict."""
+    info_path = root / "meta" / "info.json"
+    try:
+        info = json.loads(info_path.read_text())
+    except FileNotFoundError as exc:
+        raise DeasError(f"{info_path}: file not found") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DeasError(f"{info_path}: cannot read JSON ({exc})") from exc
+    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
+        raise DeasError(f"{info_path}: not a LeRobot info.json (no 'features' mapping)")
+    return info
 
 
 def _read_json(path: Path) -> dict:

@@ -30,90 +30,23 @@ unreadable (e.g. truncated) files, and empty datasets.
 
 from __future__ import annotations
 
-import json
-from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
-
 from deas_vla.data.episodes import Rollouts
+from deas_vla.data.keys import (
+    DEFAULT_ACTION_KEY,
+    DEFAULT_DONE_KEY,
+    DEFAULT_REWARD_KEY,
+    DEFAULT_STATE_KEY,
+    DEFAULT_SUCCESS_KEY,
+    make_key_spec,
+)
 from deas_vla.errors import DeasError
-
-DEFAULT_ACTION_KEY = "action"
-DEFAULT_STATE_KEY = "observation.state"
-DEFAULT_REWARD_KEY = "next.reward"
-DEFAULT_SUCCESS_KEY = "next.success"
-DEFAULT_DONE_KEY = "next.done"
 
 ACCEPTED_FORMATS = (
     "a LeRobot v3.0 or v2.1 folder (with meta/info.json) or a robomimic/RoboCasa HDF5 file (.hdf5, .h5)"
 )
 HDF5_SUFFIXES = (".hdf5", ".h5", ".he5")
-
-# The CLI flag that sets each role's key, for error messages.
-FLAGS = {
-    "action": "--action-key",
-    "state": "--state-key",
-    "embedding": "--embedding-key",
-    "reward": "--reward-key",
-    "success": "--success-key",
-    "done": "--done-key",
-    "extra": "--extra-key",
-}
-
-
-@dataclass(frozen=True)
-class KeySpec:
-    """Which dataset key feeds each role of :class:`Rollouts`; ``None`` skips the role.
-
-    ``optional`` holds the roles whose key may be absent from the dataset (the LeRobot defaults);
-    a missing key of any other role is an error that lists the available keys.
-    """
-
-    action: str
-    state: str | None
-    embedding: str | None = None
-    reward: str | None = None
-    success: str | None = None
-    done: str | None = None
-    extra: tuple[str, ...] = ()
-    optional: frozenset[str] = field(default_factory=frozenset)
-
-    def is_optional(self, role: str) -> bool:
-        return role in self.optional
-
-
-def split_keys(key: str) -> list[str]:
-    """``"a, b"`` -> ``["a", "b"]``; a key flag may list several keys separated by commas."""
-    parts = [part.strip() for part in key.split(",")]
-    if not all(parts):
-        raise DeasError(f"empty name in key list {key!r}")
-    return parts
-
-
-def check_finite(
-    values: np.ndarray,
-    key: str,
-    where: str | Path,
-    episode_index: np.ndarray,
-    frame_index: np.ndarray,
-) -> None:
-    """Raise a DeasError naming the first non-finite entry of ``values`` ``(N, ...)``.
-
-    ``episode_index`` and ``frame_index`` are ``(N,)`` and say where each row comes from.
-    """
-    if values.dtype.kind != "f" or values.size == 0:
-        return
-    finite = np.isfinite(values)
-    if finite.all():
-        return
-    bad_rows = ~finite.reshape(finite.shape[0], -1).all(axis=1)
-    row = int(np.argmax(bad_rows))
-    value = values[row].ravel()[~finite[row].ravel()][0]
-    raise DeasError(
-        f"{where}: key '{key}' has {value} at episode {int(episode_index[row])} frame "
-        f"{int(frame_index[row])} ({int(bad_rows.sum())} of {len(bad_rows)} frames there have NaN/inf)"
-    )
 
 
 def detect_format(path: str | Path) -> str:
@@ -132,6 +65,8 @@ def detect_format(path: str | Path) -> str:
         raise DeasError(
             f"{path}: unknown dataset format, no meta/info.json{hint}; expected {ACCEPTED_FORMATS}"
         )
+    from deas_vla.data.lerobot import read_info
+
     version = read_info(path).get("codebase_version")
     if version == "v3.0":
         return "lerobot-v3"
@@ -143,57 +78,12 @@ def detect_format(path: str | Path) -> str:
     )
 
 
-def read_info(root: Path) -> dict:
-    """``meta/info.json`` of a LeRobot folder as a dict."""
-    info_path = root / "meta" / "info.json"
-    try:
-        info = json.loads(info_path.read_text())
-    except FileNotFoundError as exc:
-        raise DeasError(f"{info_path}: file not found") from exc
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DeasError(f"{info_path}: cannot read JSON ({exc})") from exc
-    if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
-        raise DeasError(f"{info_path}: not a LeRobot info.json (no 'features' mapping)")
-    return info
-
-
 def _has_hdf5_signature(path: Path) -> bool:
-    with open(path, "rb") as handle:
-        return handle.read(8) == b"\x89HDF\r\n\x1a\n"
-
-
-def make_key_spec(
-    *,
-    action_key: str = DEFAULT_ACTION_KEY,
-    state_key: str | None = DEFAULT_STATE_KEY,
-    embedding_key: str | None = None,
-    reward_key: str | None = DEFAULT_REWARD_KEY,
-    success_key: str | None = DEFAULT_SUCCESS_KEY,
-    done_key: str | None = DEFAULT_DONE_KEY,
-    extra_keys: tuple[str, ...] | list[str] = (),
-) -> KeySpec:
-    """Build a :class:`KeySpec`; keys left at their LeRobot default become optional."""
-    if not action_key:
-        raise DeasError("--action-key must name a dataset key")
-    optional = {
-        role
-        for role, key, default in (
-            ("reward", reward_key, DEFAULT_REWARD_KEY),
-            ("success", success_key, DEFAULT_SUCCESS_KEY),
-            ("done", done_key, DEFAULT_DONE_KEY),
-        )
-        if key == default
-    }
-    return KeySpec(
-        action=action_key,
-        state=state_key or None,
-        embedding=embedding_key or None,
-        reward=reward_key or None,
-        success=success_key or None,
-        done=done_key or None,
-        extra=tuple(extra_keys),
-        optional=frozenset(optional),
-    )
+    try:
+        with open(path, "rb") as handle:
+            return handle.read(8) == b"\x89HDF\r\n\x1a\n"
+    except OSError as exc:
+        raise DeasError(f"{path}: cannot read ({exc.strerror or exc})") from exc
 
 
 def load_rollouts(

@@ -7,13 +7,10 @@ and ``load_embedding_cache(cache_dir, rollouts) -> (embeddings (T, D), fingerpri
 Importing this package loads neither transformers nor lerobot.
 """
 
-from deas_vla.embeddings.base import (
-    Encoder,
-    encoder_from_fingerprint,
-    encoder_from_spec,
-    fingerprint_mismatch,
-)
+from deas_vla.embeddings.base import Encoder
 from deas_vla.embeddings.cache import load_embedding_cache, write_embedding_cache
+from deas_vla.embeddings.factory import encoder_from_fingerprint, encoder_from_spec
+from deas_vla.fingerprint import fingerprint_mismatch
 
 __all__ = [
     "Encoder",

@@ -22,7 +22,6 @@ run reads the features without loading them all and calls no encoder.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import os
 from collections.abc import Iterator
@@ -34,8 +33,9 @@ import torch
 
 from deas_vla.checkpoint import atomic_write_json
 from deas_vla.data.episodes import Rollouts
-from deas_vla.embeddings.base import Encoder, fingerprint_mismatch
+from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError
+from deas_vla.fingerprint import array_digest, fingerprint_mismatch
 
 CACHE_FORMAT = "deas-vla-embedding-cache"
 CACHE_VERSION = 1
@@ -57,15 +57,6 @@ def row_index(rollouts: Rollouts) -> tuple[np.ndarray, np.ndarray]:
     return episodes, frames
 
 
-def _digest(*arrays: np.ndarray) -> str:
-    h = hashlib.sha256()
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(f"{a.dtype.str}{a.shape}".encode())
-        h.update(a.tobytes())
-    return h.hexdigest()[:16]
-
-
 def dataset_fingerprint(rollouts: Rollouts) -> dict[str, Any]:
     """What identifies the dataset a cache belongs to (``source`` is informational)."""
     episodes, frames = row_index(rollouts)
@@ -74,9 +65,9 @@ def dataset_fingerprint(rollouts: Rollouts) -> dict[str, Any]:
         "format": rollouts.format,
         "num_episodes": rollouts.num_episodes,
         "num_frames": rollouts.num_frames,
-        "index_hash": _digest(episodes, frames),
+        "index_hash": array_digest(episodes, frames),
         "action_key": rollouts.keys.get("action", "action"),
-        "action_hash": _digest(rollouts.action.astype(np.float32)),
+        "action_hash": array_digest(rollouts.action.astype(np.float32)),
     }
 
 
@@ -449,7 +440,7 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
         action = rollouts.action.astype(np.float32)
         if rows is not None:
             action = action[np.argsort(rows)]
-        if _digest(action) != ds["action_hash"]:
+        if array_digest(action) != ds["action_hash"]:
             raise DeasError(
                 f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): same episodes and "
                 f"frames as {rollouts.source} but different '{ds['action_key']}' values"

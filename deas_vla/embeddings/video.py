@@ -55,7 +55,8 @@ class LeRobotFrames:
     """
 
     def __init__(self, root: str | Path) -> None:
-        from deas_vla.data.load import detect_format, read_info
+        from deas_vla.data.lerobot import read_info
+        from deas_vla.data.load import detect_format
 
         self.root = Path(root)
         self.format = detect_format(self.root)
@@ -306,7 +307,8 @@ def decode_video_frames(path: Path, times: np.ndarray, fps: float, what: str) ->
 
 def camera_keys(dataset: str | Path) -> list[str]:
     """Video and image feature keys of a LeRobot folder (``[]`` for other formats)."""
-    from deas_vla.data.load import detect_format, read_info
+    from deas_vla.data.lerobot import read_info
+    from deas_vla.data.load import detect_format
 
     if detect_format(dataset) not in ("lerobot-v3", "lerobot-v2.1"):
         return []
