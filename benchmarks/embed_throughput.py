@@ -6,7 +6,7 @@ model written by transformers' own classes and a video dataset written by lerobo
 1. frames/s of ``write_embedding_cache`` (sequential PyAV decoding, batched encoder calls) against
    the naive per-frame loop (``LeRobotDataset[i]`` then ``encode_observation`` on one frame), and
    against a per-frame loop over already decoded frames (batching alone);
-2. time of one critic update step (``deas_vla.train.Learner``, AdamW, Polyak target) on cached
+2. time of one critic update step (``deas_vla.objective.Learner``, AdamW, Polyak target) on cached
    embeddings against the same step that first runs the encoder on the batch's current and
    next frames (frames pre-decoded in memory, which favours the naive way).
 
@@ -164,7 +164,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     from deas_vla.embeddings import load_embedding_cache, write_embedding_cache
     from deas_vla.embeddings.hf import HFEncoder
     from deas_vla.embeddings.video import LeRobotFrames
-    from deas_vla.train import Learner
+    from deas_vla.objective import Learner
 
     image_size = MODELS[args.model][0][4]
     root = write_dataset(tmp / "rollouts", args.episodes, args.length, image_size)

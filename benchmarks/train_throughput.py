@@ -93,7 +93,8 @@ def ours_items_per_s(root: Path, batches: int, batch_size: int) -> tuple[float, 
 def end_to_end(steps: int, batch_size: int, emb_dim: int) -> tuple[float, float]:
     from deas_vla import Critic, CriticConfig
     from deas_vla.data.episodes import Rollouts
-    from deas_vla.train import Learner, TrainConfig, train_critic
+    from deas_vla.objective import Learner
+    from deas_vla.train import TrainConfig, train_critic
 
     rng = np.random.default_rng(0)
     n_ep, length = 60, 200

@@ -7,7 +7,6 @@ saved with the weights, so callers always pass raw values.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import os
@@ -17,13 +16,21 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
 
+from deas_vla.config import from_dict, to_dict
 from deas_vla.errors import DeasError
 from deas_vla.hlgauss import HLGauss
 
 CONFIG_NAME = "config.json"
 WEIGHTS_NAME = "model.safetensors"
+CARD_NAME = "README.md"
+#: version of the config.json / model.safetensors layout this code writes and reads
+FORMAT_VERSION = 1
+#: no single width or input size above this is a plausible critic (refuses `proprio_dim 1e12`)
+_MAX_DIM = 1 << 20
+_MAX_PARAMETERS = 1 << 31
 
 
 @dataclass
@@ -49,37 +56,66 @@ class CriticConfig:
     state_key: str = "observation.state"
     action_key: str = "action"
     metadata: dict[str, Any] = field(default_factory=dict)
+    format_version: int = FORMAT_VERSION
 
     def __post_init__(self) -> None:
         self.q_hidden = tuple(int(h) for h in self.q_hidden)
         self.v_hidden = tuple(int(h) for h in self.v_hidden)
+        f32 = float(torch.finfo(torch.float32).max)
+        dims = (self.embedding_dim, self.state_dim, self.action_dim, self.horizon, self.num_bins)
         checks = {
-            "embedding_dim": self.embedding_dim >= 0,
-            "state_dim": self.state_dim >= 0,
-            "action_dim": self.action_dim >= 1,
-            "horizon": self.horizon >= 1,
-            "num_q": self.num_q >= 1,
-            "num_bins": self.num_bins >= 2,
-            "q_hidden": len(self.q_hidden) >= 1 and min(self.q_hidden) >= 1,
-            "v_hidden": len(self.v_hidden) >= 1 and min(self.v_hidden) >= 1,
-            "v_max": self.v_max > self.v_min,
+            "embedding_dim": 0 <= self.embedding_dim <= _MAX_DIM,
+            "state_dim": 0 <= self.state_dim <= _MAX_DIM,
+            "action_dim": 1 <= self.action_dim <= _MAX_DIM,
+            "horizon": 1 <= self.horizon <= _MAX_DIM,
+            "num_q": 1 <= self.num_q <= 64,
+            "num_bins": 2 <= self.num_bins <= _MAX_DIM,
+            "q_hidden": len(self.q_hidden) >= 1
+            and 1 <= min(self.q_hidden)
+            and max(self.q_hidden) <= _MAX_DIM,
+            "v_hidden": len(self.v_hidden) >= 1
+            and 1 <= min(self.v_hidden)
+            and max(self.v_hidden) <= _MAX_DIM,
+            "v_min": math.isfinite(self.v_min) and abs(self.v_min) < f32,
+            "v_max": math.isfinite(self.v_max) and abs(self.v_max) < f32 and self.v_max > self.v_min,
+            "sigma_ratio": math.isfinite(self.sigma_ratio) and self.sigma_ratio > 0,
+            "format_version": 1 <= self.format_version <= FORMAT_VERSION,
         }
         bad = [name for name, ok in checks.items() if not ok]
         if bad:
-            raise DeasError(f"invalid CriticConfig field(s) {bad}: {self}")
+            if bad == ["format_version"]:
+                raise DeasError(
+                    f"format_version {self.format_version} is newer than this deas-vla reads "
+                    f"({FORMAT_VERSION}): upgrade deas-vla"
+                )
+            raise DeasError(
+                f"invalid critic config field(s) {bad}: "
+                + ", ".join(f"{k}={getattr(self, k)!r}" for k in bad)
+            )
+        if self.parameter_count() > _MAX_PARAMETERS or max(dims) > _MAX_DIM:
+            raise DeasError(
+                f"critic config asks for {self.parameter_count():,} parameters, more than {_MAX_PARAMETERS:,}"
+            )
+
+    def parameter_count(self) -> int:
+        """Number of weights the config describes (to refuse absurd sizes before allocating)."""
+
+        def mlp(members: int, fan_in: int, hidden: tuple[int, ...], out: int) -> int:
+            dims = [fan_in, *hidden, out]
+            return members * sum(a * b + b for a, b in zip(dims[:-1], dims[1:], strict=True))
+
+        state = self.embedding_dim + self.state_dim
+        return mlp(self.num_q, state + self.horizon * self.action_dim, self.q_hidden, self.num_bins) + mlp(
+            1, state, self.v_hidden, self.num_bins
+        )
 
     def to_dict(self) -> dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["q_hidden"], d["v_hidden"] = list(self.q_hidden), list(self.v_hidden)
-        return d
+        return to_dict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> CriticConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - names)
-        if unknown:
-            raise DeasError(f"unknown CriticConfig keys {unknown}")
-        return cls(**d)
+    def from_dict(cls, d: Any, where: str = "critic config") -> CriticConfig:
+        """Strictly typed: a field of the wrong type or an unknown key is a DeasError naming ``where``."""
+        return from_dict(cls, d, where)
 
 
 class EnsembleMLP(nn.Module):
@@ -128,10 +164,18 @@ class EnsembleMLP(nn.Module):
         return h.reshape(e, b, n, -1)
 
 
-class Critic(nn.Module):
+class Critic(
+    nn.Module,
+    PyTorchModelHubMixin,
+    library_name="deas-vla",
+    tags=["robotics", "value-function", "deas"],
+):
     """DEAS critic: ``num_q`` distributional Q heads on ``[e, p, flatten(a)]`` and one V head on ``[e, p]``.
 
     Each head outputs ``num_bins`` logits over the HL-Gauss support ``[v_min, v_max]``.
+    Saved and loaded through ``huggingface_hub``'s ``PyTorchModelHubMixin`` (``save_pretrained``,
+    ``from_pretrained`` from a local folder or a hub id + revision, ``push_to_hub``), with this
+    project's strict checks: typed config, matching shapes, finite weights.
     """
 
     def __init__(self, config: CriticConfig) -> None:
@@ -225,34 +269,105 @@ class Critic(nn.Module):
         """V(s): ``(B, De), (B, Dp) -> (B,)``."""
         return self.hl.to_value(self.v_logits(embedding, state))
 
-    # ---- persistence --------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | os.PathLike) -> Path:
-        """Write ``config.json`` and ``model.safetensors`` into ``directory`` (each file atomically)."""
-        from deas_vla.checkpoint import atomic_save_safetensors, atomic_write_json
+    # ---- persistence (PyTorchModelHubMixin hooks) ----------------------------------------------
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """Write ``model.safetensors``, ``config.json`` and a model card, each atomically.
 
-        directory = Path(directory)
-        directory.mkdir(parents=True, exist_ok=True)
+        Refuses non-finite weights: a diverged critic is never written.
+        """
+        from deas_vla.checkpoint import atomic_save_safetensors, atomic_write_bytes, atomic_write_json
+
+        bad = [
+            k for k, v in self.state_dict().items() if v.is_floating_point() and not torch.isfinite(v).all()
+        ]
+        if bad:
+            raise DeasError(
+                f"{save_directory}: refusing to save a critic with non-finite weights in {bad[:5]}"
+            )
+        directory = Path(save_directory)
         atomic_save_safetensors(self.state_dict(), directory / WEIGHTS_NAME)
         atomic_write_json(self.config.to_dict(), directory / CONFIG_NAME)
-        return directory
+        atomic_write_bytes(model_card(self.config).encode(), directory / CARD_NAME)
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, device: str | torch.device = "cpu") -> Critic:
-        """Load a critic saved by :meth:`save_pretrained`."""
+    def from_pretrained(
+        cls,
+        pretrained_model_name_or_path: str | os.PathLike,
+        *,
+        device: str | torch.device = "cpu",
+        **kwargs: Any,
+    ) -> Critic:
+        """Load a critic from a local folder or a hub id (``revision=`` and the other hub keywords work).
+
+        Every failure (missing or unreadable files, a config of wrong types, weights that do not match
+        the config or are not finite) is one DeasError naming the file.
+        """
+        where = Path(pretrained_model_name_or_path)
+        if where.exists() and not where.is_dir():
+            raise DeasError(
+                f"{where}: not a critic folder (a critic folder holds {CONFIG_NAME} and {WEIGHTS_NAME})"
+            )
+        if where.is_dir() and not (where / CONFIG_NAME).is_file():
+            raise DeasError(
+                f"{where / CONFIG_NAME}: not found (a critic folder holds {CONFIG_NAME} and {WEIGHTS_NAME})"
+            )
+        try:
+            model = super().from_pretrained(pretrained_model_name_or_path, map_location=str(device), **kwargs)
+        except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise DeasError(f"{where / CONFIG_NAME}: not valid UTF-8 JSON ({exc})") from exc
+        except DeasError:
+            raise
+        except Exception as exc:  # huggingface_hub's errors: not found locally, offline, no such repo
+            if where.is_dir():
+                raise
+            raise DeasError(
+                f"{pretrained_model_name_or_path}: no such critic folder, and no critic could be fetched "
+                f"from the Hugging Face hub ({type(exc).__name__}: {exc})"
+            ) from exc
+        return model
+
+    @classmethod
+    def _from_pretrained(
+        cls,
+        *,
+        model_id: str,
+        revision: str | None,
+        cache_dir: str | Path | None,
+        force_download: bool,
+        local_files_only: bool,
+        token: str | bool | None,
+        map_location: str = "cpu",
+        config: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Critic:
         from safetensors.torch import load_file
 
-        directory = Path(directory)
-        cfg_path, w_path = directory / CONFIG_NAME, directory / WEIGHTS_NAME
-        for p in (cfg_path, w_path):
-            if not p.is_file():
-                raise DeasError(f"{p}: not found (a critic folder holds {CONFIG_NAME} and {WEIGHTS_NAME})")
+        if os.path.isdir(model_id):
+            w_path = Path(model_id) / WEIGHTS_NAME
+            if not w_path.is_file():
+                raise DeasError(
+                    f"{w_path}: not found (a critic folder holds {CONFIG_NAME} and {WEIGHTS_NAME})"
+                )
+        else:
+            from huggingface_hub import hf_hub_download
+
+            w_path = Path(
+                hf_hub_download(
+                    repo_id=model_id,
+                    filename=WEIGHTS_NAME,
+                    revision=revision,
+                    cache_dir=cache_dir,
+                    force_download=force_download,
+                    token=token,
+                    local_files_only=local_files_only,
+                )
+            )
+        cfg_path = w_path.parent / CONFIG_NAME
+        if config is None:
+            raise DeasError(f"{cfg_path}: not found (a critic folder holds {CONFIG_NAME} and {WEIGHTS_NAME})")
+        model = cls(CriticConfig.from_dict(config, str(cfg_path)))
         try:
-            config = CriticConfig.from_dict(json.loads(cfg_path.read_text()))
-        except (json.JSONDecodeError, TypeError) as exc:
-            raise DeasError(f"{cfg_path}: not a valid critic config ({exc})") from exc
-        model = cls(config)
-        try:
-            state = load_file(str(w_path), device=str(device))
+            state = load_file(str(w_path), device=str(map_location))
         except Exception as exc:  # safetensors raises its own error types
             raise DeasError(f"{w_path}: unreadable safetensors file ({exc})") from exc
         expected = model.state_dict()
@@ -264,5 +379,42 @@ class Critic(nn.Module):
                 f"{w_path}: does not match {cfg_path} (missing {missing[:5]}, unexpected {unexpected[:5]}, "
                 f"wrong shape {wrong[:5]})"
             )
+        bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+        if bad:
+            raise DeasError(f"{w_path}: non-finite weights in {bad[:5]} (a diverged run?)")
         model.load_state_dict(state, strict=True)
-        return model.to(device).eval()
+        return model.to(map_location).eval()
+
+
+def model_card(c: CriticConfig) -> str:
+    """A short model card: what the critic was trained on and how to use it."""
+    m = c.metadata
+    heldout = m.get("heldout", {})
+    auroc = heldout.get("v_start_auroc")
+    lines = [
+        "---",
+        "library_name: deas-vla",
+        "tags: [robotics, value-function, deas]",
+        "---",
+        "# DEAS critic",
+        "",
+        "A distributional critic Q(s, a_{t:t+H}) / V(s) trained with DEAS (detached value learning with",
+        "action sequences) by [deas-vla](https://pypi.org/project/deas-vla/).",
+        "",
+        f"- data: `{m.get('dataset', 'unknown')}`",
+        f"- reward rule: {m.get('reward_note', m.get('reward', 'unknown'))}",
+        f"- horizon H = {c.horizon}, gamma1 = {m.get('gamma1')}, gamma2 = {m.get('gamma2')}, "
+        f"expectile = {m.get('expectile')}",
+        f"- support: [{c.v_min:.4g}, {c.v_max:.4g}], {c.num_bins} HL-Gauss bins (sigma = {c.sigma_ratio} bin widths)",
+        f"- inputs: embedding {c.embedding_dim} ({(c.embedding_fingerprint or {}).get('source', 'none')}), "
+        f"state {c.state_dim} (`{c.state_key}`), action {c.action_dim} (`{c.action_key}`)",
+        "- held-out V(s_0) AUROC for success: " + ("n/a" if auroc is None else f"{auroc:.3f}"),
+        "",
+        "```python",
+        "from deas_vla import Critic, ValueGuidedSampler",
+        "critic = Critic.from_pretrained(path_or_hub_id)",
+        "sampler = ValueGuidedSampler(policy, critic, n=10)",
+        "```",
+        "",
+    ]
+    return "\n".join(lines)

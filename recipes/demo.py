@@ -16,7 +16,6 @@ evaluation use disjoint fixed ranges (:func:`deas_vla.recipes.robosuite_env.seed
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
@@ -28,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from deas_vla.config import Command, command_line, option
 from deas_vla.errors import DeasError, require
 from deas_vla.recipes.robosuite_env import (
     ENV_STATE_KEY,
@@ -46,27 +46,29 @@ POLICIES = ("scripted", "diffusion")
 class DemoConfig:
     """Settings of one demo run; ``None`` fields take the ``--quick`` or full preset."""
 
-    task: str = "Lift"
-    policy: str = "scripted"
-    quick: bool = False
-    output: str = "runs/demo"
-    episodes: int | None = None
-    eval_episodes: int | None = None
-    bc_episodes: int | None = None
-    bc_steps: int | None = None
-    critic_steps: int | None = None
-    critic_width: int | None = None
-    critic_depth: int | None = None
-    batch_size: int = 256
-    horizon: int = 16
-    n: int = 10
-    temperature: float = 1.0
-    max_steps: int | None = None
-    threads: int = 1
-    workers: int = 2
-    seed: int = 0
-    eval_split: str = "eval"
-    progress: bool = True
+    task: str = option("Lift", help="robosuite task", choices=TASKS)
+    policy: str = option("scripted", help="base chunk policy", choices=POLICIES)
+    quick: bool = option(False, help="small settings: minutes on 2 CPU cores")
+    output: str = option("runs/demo", help="output folder")
+    episodes: int | None = option(None, help="rollouts for the critic (quick 100, full 300)")
+    eval_episodes: int | None = option(None, help="evaluation episodes per method (quick 40, full 150)")
+    bc_episodes: int | None = option(None, help="scripted rollouts for diffusion BC (quick 40, full 150)")
+    bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 1000, full 4000)")
+    critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000)")
+    critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")
+    critic_depth: int | None = option(None, help="critic MLP depth (quick and full 3)")
+    batch_size: int = option(256, help="critic batch size")
+    horizon: int = option(16, help="action chunk length H of the DEAS critic")
+    n: int = option(10, help="candidates per decision")
+    temperature: float = option(1.0, help="softmax temperature")
+    max_steps: int | None = option(None, help="episode time limit (default: per task)")
+    threads: int = option(1, help="torch CPU threads per process")
+    workers: int = option(2, help="evaluation processes")
+    seed: int = option(0, help="training seed")
+    eval_split: str = option(
+        "eval", help="seeds to evaluate on: eval (the reported ones) or dev (for choosing settings)", choices=("eval", "dev")
+    )
+    progress: bool = option(True, help="progress bars")
 
     def resolved(self) -> DemoConfig:
         """A copy with every ``None`` filled from the preset (``--quick``: minutes on 2 cores)."""
@@ -569,16 +571,7 @@ def evaluate_all(cfg: DemoConfig, eval_seeds: list[int]) -> tuple[list[Any], lis
 def demo_command(cfg: DemoConfig) -> str:
     """The ``deas-vla demo`` command line that reproduces ``cfg`` (task, policy and output always,
     then every setting that differs from its default)."""
-    default = DemoConfig()
-    parts = ["deas-vla demo", f"--task {cfg.task}", f"--policy {cfg.policy}"]
-    for f in dataclasses.fields(DemoConfig):
-        value = getattr(cfg, f.name)
-        if f.name in ("task", "policy", "output", "progress") or value == getattr(default, f.name):
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        parts.append(flag if value is True else f"{flag} {value}")
-    parts.append(f"--output {cfg.output}")
-    return " ".join(parts)
+    return command_line("demo", dataclasses.replace(cfg, progress=True), always=("task", "policy", "output"))
 
 
 def _diagnostic_notes(results: list, heldout: dict[str, Any], heldout_h1: dict[str, Any]) -> list[str]:
@@ -601,9 +594,7 @@ def _diagnostic_notes(results: list, heldout: dict[str, Any], heldout_h1: dict[s
 
 
 # ---- CLI ----------------------------------------------------------------------------------------
-def _run(args: argparse.Namespace) -> int:
-    names = {f.name for f in dataclasses.fields(DemoConfig)}
-    cfg = DemoConfig(**{k: v for k, v in vars(args).items() if k in names})
+def run(cfg: DemoConfig) -> int:
     out = run_demo(cfg)
     print()
     print(out["table"])
@@ -614,48 +605,12 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
+COMMANDS = [
+    Command(
         "demo",
+        DemoConfig,
+        run,
         help="the whole loop on a robosuite task: rollouts -> critic -> guided sampling -> report",
         description=__doc__.split("\n\n")[0],
     )
-    p.add_argument("--task", default="Lift", help=f"robosuite task: {', '.join(TASKS)} (default: Lift)")
-    p.add_argument(
-        "--policy", default="scripted", choices=POLICIES, help="base chunk policy (default: scripted)"
-    )
-    p.add_argument("--quick", action="store_true", help="small settings: minutes on 2 CPU cores")
-    p.add_argument("--output", default="runs/demo", help="output folder (default: runs/demo)")
-    p.add_argument("--episodes", type=int, default=None, help="rollouts for the critic (quick 100, full 300)")
-    p.add_argument(
-        "--eval-episodes", type=int, default=None, help="evaluation episodes per method (quick 40, full 150)"
-    )
-    p.add_argument(
-        "--bc-episodes",
-        type=int,
-        default=None,
-        help="scripted rollouts for diffusion BC (quick 40, full 150)",
-    )
-    p.add_argument(
-        "--bc-steps", type=int, default=None, help="diffusion BC gradient steps (quick 1000, full 4000)"
-    )
-    p.add_argument(
-        "--critic-steps", type=int, default=None, help="critic gradient steps (quick 1000, full 3000)"
-    )
-    p.add_argument("--critic-width", type=int, default=None, help="critic MLP width (default 256)")
-    p.add_argument("--critic-depth", type=int, default=None, help="critic MLP depth (default 3)")
-    p.add_argument("--batch-size", type=int, default=256, help="critic batch size (default 256)")
-    p.add_argument("--n", type=int, default=10, help="candidates per decision (default 10)")
-    p.add_argument("--temperature", type=float, default=1.0, help="softmax temperature (default 1.0)")
-    p.add_argument("--max-steps", type=int, default=None, help="episode time limit (default: per task)")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads per process (default 1)")
-    p.add_argument("--workers", type=int, default=2, help="evaluation processes (default 2)")
-    p.add_argument("--seed", type=int, default=0, help="training seed (default 0)")
-    p.add_argument(
-        "--eval-split",
-        default="eval",
-        choices=("eval", "dev"),
-        help="seeds to evaluate on: eval (the reported ones) or dev (for choosing settings; default eval)",
-    )
-    p.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bars")
-    p.set_defaults(func=_run)
+]

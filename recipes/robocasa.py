@@ -27,7 +27,6 @@ every subcommand except ``tasks`` prints the installation steps and exits with s
 
 from __future__ import annotations
 
-import argparse
 import importlib
 import json
 import os
@@ -38,6 +37,7 @@ from typing import Any
 
 import numpy as np
 
+from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
 from deas_vla.recipes.robosuite_env import IMAGE_PREFIX, STATE_KEY, TASK_KEY
 
@@ -472,7 +472,51 @@ def _status_or_exit(task: str) -> int:
     return 0
 
 
-def _cmd_tasks(args: argparse.Namespace) -> int:
+@dataclass
+class TasksConfig:
+    """``deas-vla robocasa tasks``: no settings."""
+
+
+@dataclass
+class CheckConfig:
+    """``deas-vla robocasa check``."""
+
+    task: str = option("PnPCounterToMicrowave", help="atomic task to check, RoboCasa 0.2 or 1.0 name")
+
+
+@dataclass
+class RobocasaEnvOptions:
+    """Settings shared by ``collect`` and ``evaluate``."""
+
+    task: str = option("", help="atomic task, RoboCasa 0.2 or 1.0 name (see `deas-vla robocasa tasks`)", required=True)
+    policy: str = option("", help="lerobot:<checkpoint> or <module>:<factory>", required=True)
+    output: str = option("", help="output folder", required=True)
+    camera_size: int = option(128, help="camera height and width")
+    max_steps: int | None = option(None, help="episode time limit (default: the task's horizon)")
+    execute_steps: int | None = option(None, help="actions executed per chunk (default: all / H)")
+    progress: bool = option(True, help="progress bars")
+
+
+@dataclass
+class CollectConfig(RobocasaEnvOptions):
+    """``deas-vla robocasa collect``: roll a policy out on seen objects into a LeRobot dataset (resumed if it exists)."""
+
+    episodes: int = option(300, help="rollouts (300, as in the paper)")
+
+
+@dataclass
+class EvaluateConfig(RobocasaEnvOptions):
+    """``deas-vla robocasa evaluate``: base vs DEAS best-of-N on unseen objects, 5 scenes x 3 seeds."""
+
+    critic: str = option("", help="critic folder from train-critic", required=True)
+    critic_h1: str | None = option(None, help="optional H=1 critic for the IQL-style baseline")
+    episodes: int = option(50, help="episodes per seed group")
+    seeds: int = option(3, help="seed groups")
+    n: int = option(10, help="candidates per decision")
+    temperature: float = option(1.0, help="softmax temperature")
+
+
+def _cmd_tasks(cfg: TasksConfig) -> int:
     print(f"{'RoboCasa 0.2':<24} {'RoboCasa 1.0':<30} {'horizon 0.2':>11} {'horizon 1.0':>11}  note")
     for t in TASKS:
         note = ("paper" if t.v02 in PAPER_TASKS else "") + ("" if t.exact else " closest 1.0 task")
@@ -480,56 +524,56 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_check(args: argparse.Namespace) -> int:
-    find_task(args.task)
-    if rc := _status_or_exit(args.task):
+def _cmd_check(cfg: CheckConfig) -> int:
+    find_task(cfg.task)
+    if rc := _status_or_exit(cfg.task):
         return rc
     import robocasa
 
     version = str(getattr(robocasa, "__version__", "?"))
     print(
-        f"robocasa {version}: task {args.task} -> env {env_name(args.task, version)}, horizon "
-        f"{horizon(args.task, version)}, collection objects '{object_split(version, False)}', "
+        f"robocasa {version}: task {cfg.task} -> env {env_name(cfg.task, version)}, horizon "
+        f"{horizon(cfg.task, version)}, collection objects '{object_split(version, False)}', "
         f"evaluation objects '{object_split(version, True)}'"
     )
     return 0
 
 
-def _cmd_collect(args: argparse.Namespace) -> int:
-    find_task(args.task)
-    if rc := _status_or_exit(args.task):
+def _cmd_collect(cfg: CollectConfig) -> int:
+    find_task(cfg.task)
+    if rc := _status_or_exit(cfg.task):
         return rc
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
 
     env = RoboCasaEnv(
         RoboCasaConfig(
-            task=args.task, unseen_objects=False, camera_size=args.camera_size, max_steps=args.max_steps
+            task=cfg.task, unseen_objects=False, camera_size=cfg.camera_size, max_steps=cfg.max_steps
         )
     )
-    policy = AdapterChunkPolicy(load_policy(args.policy))
+    policy = AdapterChunkPolicy(load_policy(cfg.policy))
     res = collect(
         env,
-        ChunkPolicyRunner(policy, execute_steps=args.execute_steps),
-        args.output,
-        args.episodes,
+        ChunkPolicyRunner(policy, execute_steps=cfg.execute_steps),
+        cfg.output,
+        cfg.episodes,
         split="collect",
-        policy_name=args.policy,
-        repo_id=f"deas-vla/robocasa-{args.task}",
-        progress=args.progress,
-        episode_seeds=collection_plan(args.episodes),
+        policy_name=cfg.policy,
+        repo_id=f"deas-vla/robocasa-{cfg.task}",
+        progress=cfg.progress,
+        episode_seeds=collection_plan(cfg.episodes),
     )
     print(f"{res.num_episodes} episodes in {res.root} (success rate {res.success_rate:.1%})")
     return 0
 
 
-def _cmd_evaluate(args: argparse.Namespace) -> int:
-    find_task(args.task)
-    if rc := _status_or_exit(args.task):
+def _cmd_evaluate(cfg: EvaluateConfig) -> int:
+    find_task(cfg.task)
+    if rc := _status_or_exit(cfg.task):
         return rc
-    return evaluate_robocasa(args)
+    return evaluate_robocasa(cfg)
 
 
-def evaluate_robocasa(args: argparse.Namespace) -> int:
+def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on unseen objects over the evaluation plan."""
     from deas_vla import Critic
     from deas_vla.recipes.evaluate import (
@@ -543,45 +587,45 @@ def evaluate_robocasa(args: argparse.Namespace) -> int:
     )
     from deas_vla.sampler import ValueGuidedSampler
 
-    loaded = load_policy(args.policy)
+    loaded = load_policy(cfg.policy)
     policy = AdapterChunkPolicy(loaded)
-    critic = Critic.from_pretrained(args.critic)
+    critic = Critic.from_pretrained(cfg.critic)
     encoder = _encoder_for(critic)
-    plan = eval_plan(args.episodes, args.seeds)
-    methods: dict[str, Any] = {"base": BaseRunner(policy, execute_steps=args.execute_steps)}
+    plan = eval_plan(cfg.episodes, cfg.seeds)
+    methods: dict[str, Any] = {"base": BaseRunner(policy, execute_steps=cfg.execute_steps)}
     for selection in ("greedy", "softmax"):
         sampler = ValueGuidedSampler(
             loaded.policy,
             critic,
-            n=args.n,
+            n=cfg.n,
             selection=selection,
-            temperature=args.temperature,
-            execute_steps=args.execute_steps,
+            temperature=cfg.temperature,
+            execute_steps=cfg.execute_steps,
             encoder=encoder,
             **loaded.adapter_kwargs,
         )
         methods[f"deas-{selection}"] = SamplerRunner(
             sampler, policy, postprocess=groot_action_to_env if loaded.groot_actions else None
         )
-    if args.critic_h1:
-        h1 = Critic.from_pretrained(args.critic_h1)
+    if cfg.critic_h1:
+        h1 = Critic.from_pretrained(cfg.critic_h1)
         methods["iql-h1"] = FirstActionRunner(
-            policy, h1, args.n, args.execute_steps, encoder=_encoder_for(h1)
+            policy, h1, cfg.n, cfg.execute_steps, encoder=_encoder_for(h1)
         )
     results = {name: MethodResult(name=name, seeds=[], successes=[], lengths=[]) for name in methods}
     for scene in sorted({t.scene for t in plan}):
         env = RoboCasaEnv(
             RoboCasaConfig(
-                task=args.task,
+                task=cfg.task,
                 unseen_objects=True,
                 scene=scene,
-                camera_size=args.camera_size,
-                max_steps=args.max_steps,
+                camera_size=cfg.camera_size,
+                max_steps=cfg.max_steps,
             )
         )
         trial_seeds = [t.seed for t in plan if t.scene == scene]
         for name, runner in methods.items():
-            r, _ = evaluate_method(env, runner, f"{name} scene {scene}", trial_seeds, progress=args.progress)
+            r, _ = evaluate_method(env, runner, f"{name} scene {scene}", trial_seeds, progress=cfg.progress)
             results[name].seeds += r.seeds
             results[name].successes += r.successes
             results[name].lengths += r.lengths
@@ -594,14 +638,14 @@ def evaluate_robocasa(args: argparse.Namespace) -> int:
             results[name].diversity = float(np.mean([d["diversity"] for d in decisions]))
     ordered = list(results.values())
     meta = {
-        "title": f"RoboCasa {args.task}: base vs value-guided sampling",
-        "policy": args.policy,
-        "critic": args.critic,
-        "evaluation": f"{len(plan)} episodes: {args.episodes} per seed group x {args.seeds} groups over scenes "
+        "title": f"RoboCasa {cfg.task}: base vs value-guided sampling",
+        "policy": cfg.policy,
+        "critic": cfg.critic,
+        "evaluation": f"{len(plan)} episodes: {cfg.episodes} per seed group x {cfg.seeds} groups over scenes "
         f"{list(EVAL_SCENES)}, unseen objects",
-        "selection": f"N={args.n}, softmax temperature {args.temperature}",
+        "selection": f"N={cfg.n}, softmax temperature {cfg.temperature}",
     }
-    paths = write_report(args.output, ordered, meta)
+    paths = write_report(cfg.output, ordered, meta)
     print(format_table(ordered, title=meta["title"]))
     print(f"report: {paths['report']}")
     return 0
@@ -616,52 +660,19 @@ def _encoder_for(critic: Any) -> Any:
     return encoder_from_fingerprint(fp)
 
 
-def register(subparsers: Any) -> None:
-    p = subparsers.add_parser(
-        "robocasa",
-        help="RoboCasa Kitchen: collect rollouts of a policy, evaluate base vs value-guided sampling",
-        description=__doc__.split("\n\n")[0],
-    )
-    sub = p.add_subparsers(dest="robocasa_command", metavar="STEP")
-    sub.required = True
-
-    def common(q: argparse.ArgumentParser) -> None:
-        q.add_argument(
-            "--task",
-            required=True,
-            help="atomic task, RoboCasa 0.2 or 1.0 name (see `deas-vla robocasa tasks`)",
-        )
-        q.add_argument("--camera-size", type=int, default=128, help="camera height and width (default 128)")
-        q.add_argument(
-            "--max-steps", type=int, default=None, help="episode time limit (default: the task's horizon)"
-        )
-        q.add_argument(
-            "--progress", action=argparse.BooleanOptionalAction, default=True, help="progress bars"
-        )
-
-    q = sub.add_parser("tasks", help="list the atomic tasks with both names and horizons")
-    q.set_defaults(func=_cmd_tasks)
-    q = sub.add_parser("check", help="check that RoboCasa and its assets are installed")
-    q.add_argument("--task", default="PnPCounterToMicrowave")
-    q.set_defaults(func=_cmd_check)
-    q = sub.add_parser("collect", help="roll a policy out on seen objects into a LeRobot dataset")
-    common(q)
-    q.add_argument("--policy", required=True, help="lerobot:<checkpoint> or <module>:<factory>")
-    q.add_argument("--episodes", type=int, default=300, help="rollouts (default 300, as in the paper)")
-    q.add_argument(
-        "--execute-steps", type=int, default=None, help="actions executed per chunk (default: all)"
-    )
-    q.add_argument("--output", required=True, help="dataset folder (resumed if it exists)")
-    q.set_defaults(func=_cmd_collect)
-    q = sub.add_parser("evaluate", help="base vs DEAS best-of-N on unseen objects, 5 scenes x 3 seeds")
-    common(q)
-    q.add_argument("--policy", required=True, help="lerobot:<checkpoint> or <module>:<factory>")
-    q.add_argument("--critic", required=True, help="critic folder from train-critic")
-    q.add_argument("--critic-h1", default=None, help="optional H=1 critic for the IQL-style baseline")
-    q.add_argument("--episodes", type=int, default=50, help="episodes per seed group (default 50)")
-    q.add_argument("--seeds", type=int, default=3, help="seed groups (default 3)")
-    q.add_argument("--n", type=int, default=10, help="candidates per decision (default 10)")
-    q.add_argument("--temperature", type=float, default=1.0, help="softmax temperature (default 1.0)")
-    q.add_argument("--execute-steps", type=int, default=None, help="actions executed per chunk (default: H)")
-    q.add_argument("--output", required=True, help="report folder")
-    q.set_defaults(func=_cmd_evaluate)
+COMMANDS = [
+    Command("robocasa tasks", TasksConfig, _cmd_tasks, help="list the atomic tasks with both names and horizons"),
+    Command("robocasa check", CheckConfig, _cmd_check, help="check that RoboCasa and its assets are installed"),
+    Command(
+        "robocasa collect",
+        CollectConfig,
+        _cmd_collect,
+        help="roll a policy out on seen objects into a LeRobot dataset",
+    ),
+    Command(
+        "robocasa evaluate",
+        EvaluateConfig,
+        _cmd_evaluate,
+        help="base vs DEAS best-of-N on unseen objects, 5 scenes x 3 seeds",
+    ),
+]

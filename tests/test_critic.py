@@ -48,7 +48,7 @@ def test_normalisation_is_applied_and_saved(tmp_path):
     after = c.score(e, p, a)
     assert not torch.allclose(before, after)
     c.save_pretrained(tmp_path)
-    assert {f.name for f in tmp_path.iterdir()} == {"config.json", "model.safetensors"}
+    assert {f.name for f in tmp_path.iterdir()} == {"config.json", "model.safetensors", "README.md"}
     loaded = Critic.from_pretrained(tmp_path)
     assert torch.allclose(loaded.score(e, p, a), after)
     assert torch.allclose(loaded.value(e, p), c.value(e, p))

@@ -113,9 +113,7 @@ def test_outputs_diagnostics_and_resume_guard(tmp_path, capsys):
     assert any((out / "tensorboard").iterdir())
     ev = json.loads((out / "eval.json").read_text())
     assert ev["episodes"] == 9 and "mae" in ev["q_calibration"]
-    assert (
-        ev["v_start_auroc"] != ev["v_start_auroc"]
-    )  # every countdown episode succeeds: AUROC undefined (NaN)
+    assert ev["v_start_auroc"] is None  # every countdown episode succeeds: AUROC undefined, null in JSON
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     keys = set().union(*rows)
     assert {"loss/q", "loss/v", "value/q", "value/v", "value/bellman_target", "heldout/v_start_auroc"} <= keys

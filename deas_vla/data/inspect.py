@@ -2,21 +2,15 @@
 
 from __future__ import annotations
 
-import argparse
 import json
+from dataclasses import dataclass
 
 import numpy as np
 
+from deas_vla.config import Command, option
 from deas_vla.data.episodes import Rollouts
-from deas_vla.data.load import (
-    DEFAULT_ACTION_KEY,
-    DEFAULT_DONE_KEY,
-    DEFAULT_REWARD_KEY,
-    DEFAULT_STATE_KEY,
-    DEFAULT_SUCCESS_KEY,
-    list_keys,
-    load_rollouts,
-)
+from deas_vla.data.load import list_keys
+from deas_vla.data.options import DatasetOptions
 
 _ROLES = ("action", "state", "embedding", "reward", "success", "done", "episode_success", "frame_index")
 
@@ -147,61 +141,30 @@ def print_summary(rollouts: Rollouts, dataset_keys: dict[str, dict] | None = Non
             print(f"  {name:<{width}}  {tuple(k['shape'])} {k['dtype']}{of}")
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "inspect",
-        help="summarise a rollout dataset (episodes, success, rewards, keys)",
-        description="Read a LeRobot v3.0/v2.1 folder or a robomimic/RoboCasa HDF5 file as deas-vla would and "
-        "print episodes, frames, success rate, reward statistics and every key's shape and dtype.",
-    )
-    add_key_arguments(parser)
-    parser.add_argument("--json", action="store_true", help="print the summary as JSON")
-    parser.set_defaults(func=_run)
+@dataclass
+class InspectConfig(DatasetOptions):
+    """``deas-vla inspect``: read a dataset as deas-vla would and summarise it."""
+
+    json: bool = option(False, help="print the summary as JSON")
 
 
-def add_key_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--dataset`` and the key flags of :func:`~deas_vla.data.load.load_rollouts`."""
-    parser.add_argument(
-        "--dataset", required=True, help="LeRobot v3.0/v2.1 folder or robomimic/RoboCasa .hdf5"
-    )
-    parser.add_argument(
-        "--action-key",
-        default=DEFAULT_ACTION_KEY,
-        help="action key(s), comma-separated; modality parts like action.eef_pos work too",
-    )
-    parser.add_argument(
-        "--state-key",
-        default=DEFAULT_STATE_KEY,
-        help='state key(s), comma-separated, e.g. "state.eef_pos,state.gripper_qpos"; "" for none',
-    )
-    parser.add_argument("--embedding-key", default=None, help="precomputed embedding column (optional)")
-    parser.add_argument("--reward-key", default=DEFAULT_REWARD_KEY, help="per-frame reward")
-    parser.add_argument("--success-key", default=DEFAULT_SUCCESS_KEY, help="per-frame success flag")
-    parser.add_argument("--done-key", default=DEFAULT_DONE_KEY, help="per-frame done flag")
-    parser.add_argument(
-        "--extra-key", action="append", default=[], help="another per-frame key to read (repeatable)"
-    )
-
-
-def load_from_args(args: argparse.Namespace) -> Rollouts:
-    """:func:`load_rollouts` with the flags of :func:`add_key_arguments`."""
-    return load_rollouts(
-        args.dataset,
-        action_key=args.action_key,
-        state_key=args.state_key,
-        embedding_key=args.embedding_key,
-        reward_key=args.reward_key,
-        success_key=args.success_key,
-        done_key=args.done_key,
-        extra_keys=tuple(args.extra_key),
-    )
-
-
-def _run(args: argparse.Namespace) -> int:
-    rollouts = load_from_args(args)
-    dataset_keys = list_keys(args.dataset)
-    if args.json:
+def run(cfg: InspectConfig) -> int:
+    rollouts = cfg.load()
+    dataset_keys = list_keys(cfg.dataset)
+    if cfg.json:
         print(json.dumps({**summarize(rollouts), "dataset_keys": dataset_keys}, indent=2))
     else:
         print_summary(rollouts, dataset_keys)
     return 0
+
+
+COMMANDS = [
+    Command(
+        "inspect",
+        InspectConfig,
+        run,
+        help="summarise a rollout dataset (episodes, success, rewards, keys)",
+        description="Read a LeRobot v3.0/v2.1 folder or a robomimic/RoboCasa HDF5 file as deas-vla would and "
+        "print episodes, frames, success rate, reward statistics and every key's shape and dtype.",
+    )
+]

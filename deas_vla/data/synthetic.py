@@ -17,7 +17,6 @@ root=path)`` reads them; they are written with pyarrow only.
 
 from __future__ import annotations
 
-import argparse
 import json
 import shutil
 import uuid
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
 
 CODEBASE_VERSION = "v3.0"
@@ -350,27 +350,29 @@ def _write_json(path: Path, value: dict) -> None:
     path.write_text(json.dumps(value, indent=4, ensure_ascii=False))
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
-        "make-dataset",
-        help="write a small generated reaching dataset in LeRobot v3.0 layout",
-        description="Write a point-mass reaching dataset (noisy scripted policy, some successes, some "
-        "time-limit truncations) in LeRobot v3.0 layout, readable by deas-vla and lerobot.",
-    )
-    parser.add_argument("--output", required=True, type=Path, help="folder to create (must not exist)")
-    parser.add_argument("--episodes", type=int, default=200, help="number of episodes (default 200)")
-    parser.add_argument("--dim", type=int, default=2, choices=(1, 2), help="1-D or 2-D reaching (default 2)")
-    parser.add_argument("--max-steps", type=int, default=60, help="time limit per episode (default 60)")
-    parser.add_argument("--fps", type=int, default=10, help="frames per second recorded in info.json")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.set_defaults(func=_run)
+@dataclass
+class MakeDatasetConfig:
+    """``deas-vla make-dataset``: a point-mass reaching dataset in LeRobot v3.0 layout."""
+
+    output: str = option("", help="folder to create (must not exist)", required=True)
+    episodes: int = option(200, help="number of episodes")
+    dim: int = option(2, help="1-D or 2-D reaching", choices=(1, 2))
+    max_steps: int = option(60, help="time limit per episode")
+    fps: int = option(10, help="frames per second recorded in info.json")
+    seed: int = option(0, help="random seed")
+
+    def __post_init__(self) -> None:
+        if self.fps < 1:
+            raise DeasError(f"--fps must be positive, got {self.fps}")
+        if self.episodes < 1:
+            raise DeasError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.max_steps < 2:
+            raise DeasError(f"--max-steps must be >= 2, got {self.max_steps}")
 
 
-def _run(args: argparse.Namespace) -> int:
-    if args.fps < 1:
-        raise DeasError(f"--fps must be positive, got {args.fps}")
+def run(cfg: MakeDatasetConfig) -> int:
     root = write_synthetic_lerobot_v3(
-        args.output, args.episodes, dim=args.dim, max_steps=args.max_steps, fps=args.fps, seed=args.seed
+        Path(cfg.output), cfg.episodes, dim=cfg.dim, max_steps=cfg.max_steps, fps=cfg.fps, seed=cfg.seed
     )
     from deas_vla.data.inspect import print_summary
     from deas_vla.data.load import load_rollouts
@@ -378,3 +380,15 @@ def _run(args: argparse.Namespace) -> int:
     print(f"wrote {root}")
     print_summary(load_rollouts(root))
     return 0
+
+
+COMMANDS = [
+    Command(
+        "make-dataset",
+        MakeDatasetConfig,
+        run,
+        help="write a small generated reaching dataset in LeRobot v3.0 layout",
+        description="Write a point-mass reaching dataset (noisy scripted policy, some successes, some "
+        "time-limit truncations) in LeRobot v3.0 layout, readable by deas-vla and lerobot.",
+    )
+]

@@ -21,10 +21,10 @@ run reads the features without loading them all and calls no encoder.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +32,7 @@ import numpy as np
 import torch
 
 from deas_vla.checkpoint import atomic_write_json
+from deas_vla.config import Command, option
 from deas_vla.data.episodes import Rollouts
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError
@@ -460,11 +461,44 @@ def _lookup(cache_ep: np.ndarray, cache_fr: np.ndarray, ep: np.ndarray, fr: np.n
 
 
 # ---- CLI ------------------------------------------------------------------------------------------
-def _run(args: argparse.Namespace) -> int:
+@dataclass
+class EmbedConfig:
+    """``deas-vla embed``: every frame of a dataset through a frozen encoder, once, into a cache."""
+
+    dataset: str = option("", help="LeRobot v3.0/v2.1 folder (HDF5 files for state: encoders)", required=True)
+    encoder: str = option(
+        "",
+        help="hub id or local model folder (SmolVLM/Idefics3, PaliGemma, SigLIP, CLIP), policy:<checkpoint>, "
+        "or state:key1,key2",
+        required=True,
+    )
+    output: str = option("", help="cache folder to create (or to continue with --resume)", required=True)
+    batch_size: int = option(32, help="frames per encoder call")
+    device: str | None = option(None, help="torch device (default: cuda if available, else cpu)")
+    dtype: str | None = option(
+        None, help="model precision (default: bf16 on GPU)", choices=("float32", "bfloat16", "float16")
+    )
+    image_keys: str | None = option(None, help="comma-separated cameras in prompt order (default: all)")
+    layer: int = option(-1, help="hidden layer to mean-pool (-1: the last)")
+    shard_frames: int = option(2048, help="frames per shard, the unit of resuming")
+    resume: bool = option(False, help="continue an unfinished cache in --output")
+    offline: bool = option(False, help="never contact the Hugging Face hub")
+    processor_arg: list[str] = option(
+        [], help="extra processor argument KEY=VALUE (JSON value), e.g. do_image_splitting=false; repeatable",
+        metavar="KEY=VALUE",
+    )
+
+    def __post_init__(self) -> None:
+        for flag, value in (("--batch-size", self.batch_size), ("--shard-frames", self.shard_frames)):
+            if value < 1:
+                raise DeasError(f"{flag} must be >= 1, got {value}")
+
+
+def run(cfg: EmbedConfig) -> int:
     from deas_vla.embeddings.base import encoder_from_spec
 
     processor_kwargs = {}
-    for item in args.processor_arg:
+    for item in cfg.processor_arg:
         key, sep, value = item.partition("=")
         if not sep:
             raise DeasError(f"--processor-arg {item!r}: write KEY=VALUE")
@@ -473,66 +507,36 @@ def _run(args: argparse.Namespace) -> int:
         except ValueError:
             processor_kwargs[key] = value
     encoder = encoder_from_spec(
-        args.encoder,
-        dataset=args.dataset,
-        image_keys=[k.strip() for k in args.image_keys.split(",") if k.strip()] if args.image_keys else None,
-        layer=args.layer,
-        device=args.device,
-        dtype=args.dtype,
-        local_files_only=args.offline,
+        cfg.encoder,
+        dataset=cfg.dataset,
+        image_keys=[k.strip() for k in cfg.image_keys.split(",") if k.strip()] if cfg.image_keys else None,
+        layer=cfg.layer,
+        device=cfg.device,
+        dtype=cfg.dtype,
+        local_files_only=cfg.offline,
         processor_kwargs=processor_kwargs,
     )
     out = write_embedding_cache(
-        args.dataset,
+        cfg.dataset,
         encoder,
-        args.output,
-        batch_size=args.batch_size,
-        shard_frames=args.shard_frames,
-        resume=args.resume,
+        cfg.output,
+        batch_size=cfg.batch_size,
+        shard_frames=cfg.shard_frames,
+        resume=cfg.resume,
     )
     meta = _read_meta(out)
     print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {_short(meta['encoder'])})")
     return 0
 
 
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
+COMMANDS = [
+    Command(
         "embed",
+        EmbedConfig,
+        run,
         help="precompute frozen embeddings of a dataset into a cache (for train-critic --embeddings)",
         description="Embed every frame of a rollout dataset once with a frozen encoder and store the features "
         "as safetensors shards plus an (episode, frame) index. `deas-vla train-critic --embeddings CACHE` "
         "then reads them without running the encoder.",
     )
-    p.add_argument(
-        "--dataset", required=True, help="LeRobot v3.0/v2.1 folder (HDF5 files for state: encoders)"
-    )
-    p.add_argument(
-        "--encoder",
-        required=True,
-        help="hub id or local model folder (SmolVLM/Idefics3, PaliGemma, SigLIP, CLIP), policy:<checkpoint>, "
-        "or state:key1,key2",
-    )
-    p.add_argument("--output", required=True, help="cache folder to create (or to continue with --resume)")
-    p.add_argument("--batch-size", type=int, default=32, help="frames per encoder call (default 32)")
-    p.add_argument("--device", default=None, help="torch device (default: cuda if available, else cpu)")
-    p.add_argument(
-        "--dtype",
-        default=None,
-        choices=["float32", "bfloat16", "float16"],
-        help="model precision (default: bf16 on GPU)",
-    )
-    p.add_argument(
-        "--image-keys", default=None, help="comma-separated cameras in prompt order (default: all)"
-    )
-    p.add_argument("--layer", type=int, default=-1, help="hidden layer to mean-pool (default -1, the last)")
-    p.add_argument("--shard-frames", type=int, default=2048, help="frames per shard, the unit of resuming")
-    p.add_argument("--resume", action="store_true", help="continue an unfinished cache in --output")
-    p.add_argument("--offline", action="store_true", help="never contact the Hugging Face hub")
-    p.add_argument(
-        "--processor-arg",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="extra processor argument (JSON value), e.g. do_image_splitting=false; repeatable",
-    )
-    p.set_defaults(func=_run)
+]
