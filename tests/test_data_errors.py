@@ -11,10 +11,12 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from tests.fixtures.datasets import make_episodes, make_hdf5_episodes, write_lerobot_v21, write_robomimic_hdf5
 
 from deas_vla.cli import main
+from deas_vla.data.load import list_keys, load_rollouts
 from deas_vla.data.synthetic import write_synthetic_lerobot_v3
+from deas_vla.errors import DeasError
+from tests.fixtures.datasets import make_episodes, make_hdf5_episodes, write_lerobot_v21, write_robomimic_hdf5
 
 V3_DATA = Path("data") / "chunk-000" / "file-000.parquet"
 V3_EPISODES = Path("meta") / "episodes" / "chunk-000" / "file-000.parquet"
@@ -363,3 +365,119 @@ def test_make_dataset_refuses_a_non_empty_output(capsys, v3):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("error: ") and str(v3) in err[0] and "not empty" in err[0]
     assert sorted(p.relative_to(v3) for p in v3.rglob("*")) == before  # nothing touched
+
+
+# ------------------------------------------------- flags, metadata and layout that are malformed (issue 10)
+
+
+def load_error(path: Path, **keys: str | None) -> str:
+    """``load_rollouts(path, **keys)``; assert it raises a one-line DeasError and return its message."""
+    with pytest.raises(DeasError) as info:
+        load_rollouts(path, **keys)
+    message = str(info.value)
+    assert "\n" not in message and type(info.value) is DeasError
+    return message
+
+
+def _set_column(path: Path, column: str, values: np.ndarray) -> None:
+    table = pq.read_table(path)
+    field = table.schema.get_field_index(column)
+    pq.write_table(table.set_column(field, column, pa.array(values)), path)
+
+
+@pytest.mark.parametrize("role", ["next.success", "next.done"])
+def test_nan_in_a_float_flag_column_is_refused_not_read_as_true(tmp_path, role):
+    root = write_lerobot_v21(tmp_path / "v21", make_episodes(3, lengths=[6, 7, 8]))
+    path = root / "data" / "chunk-000" / "episode_000001.parquet"
+    values = pq.read_table(path).column(role).to_numpy().astype(np.float32)
+    values[2] = np.nan
+    _set_column(path, role, values)
+    assert f"{path}: key '{role}' has nan at episode 1 frame 2" in load_error(root)
+    values[2] = 0.5
+    _set_column(path, role, values)
+    message = load_error(root)
+    assert f"{path}: key '{role}' has 0.5 at episode 1 frame 2, expected 0 or 1" in message
+    values[2] = 1.0  # a float 0/1 flag column is fine
+    _set_column(path, role, values)
+    assert load_rollouts(root).success[6 + 2] == (role == "next.success")
+
+
+def test_nan_done_in_a_dataset_written_by_lerobot(tmp_path):
+    from tests.fixtures.datasets import write_lerobot_v3_with_lerobot
+
+    pytest.importorskip("lerobot")
+    root = write_lerobot_v3_with_lerobot(tmp_path / "v3", make_episodes(3, lengths=[5, 6, 7]))
+    table = pq.read_table(root / V3_DATA)
+    done = np.asarray(table.column("next.done").to_pylist(), dtype=np.float64).reshape(-1)
+    episode, frame = table.column("episode_index").to_numpy(), table.column("frame_index").to_numpy()
+    done[int(np.flatnonzero((episode == 2) & (frame == 4))[0])] = np.nan
+    _set_column(root / V3_DATA, "next.done", done)
+    assert f"{root / V3_DATA}: key 'next.done' has nan at episode 2 frame 4" in load_error(root)
+
+
+def test_nan_flags_in_hdf5(tmp_path):
+    demos = make_hdf5_episodes([0, 1, 2])
+    demos[1]["dones"] = demos[1]["dones"].astype(np.float64)
+    demos[1]["dones"][1] = np.nan
+    path = write_robomimic_hdf5(tmp_path / "dones.hdf5", demos)
+    assert f"{path}: key 'dones' has nan at episode 1 frame 1" in load_error(path)
+    # next.success is derived from the rewards: a NaN reward is refused even when rewards are not read
+    demos = make_hdf5_episodes([0, 1, 2])
+    demos[2]["rewards"][0] = np.nan
+    path = write_robomimic_hdf5(tmp_path / "rewards.hdf5", demos)
+    assert f"{path}: key 'rewards' has nan at episode 2 frame 0" in load_error(path, reward_key=None)
+
+
+def test_info_json_feature_that_is_not_a_mapping_or_has_a_bad_shape(tmp_path, v21):
+    info_path = v21 / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    for feature, expected in (
+        (5, "feature 'action' is 5, expected a mapping with 'dtype' and 'shape'"),
+        ({"dtype": "float32", "shape": 3}, "feature 'action' has shape 3, expected a list of sizes"),
+        ({"dtype": "float32", "shape": ["3"]}, "feature 'action' has shape [\"3\"], expected a list"),
+        ({"dtype": 7, "shape": [3]}, "feature 'action' has dtype 7, expected a string"),
+    ):
+        info_path.write_text(json.dumps(info | {"features": info["features"] | {"action": feature}}))
+        assert f"{info_path}: {expected}" in load_error(v21)
+        with pytest.raises(DeasError, match="feature 'action'"):
+            list_keys(v21)
+
+
+@pytest.mark.parametrize("value", ["1000", 2.5, 0, True])
+def test_v21_chunks_size_that_is_not_a_positive_integer(v21, value):
+    info_path = v21 / "meta" / "info.json"
+    info_path.write_text(json.dumps(json.loads(info_path.read_text()) | {"chunks_size": value}))
+    message = load_error(v21)
+    assert f"{info_path}: 'chunks_size' is {json.dumps(value)}, expected a positive integer" in message
+
+
+def test_modality_json_group_that_is_not_a_mapping(v21):
+    path = v21 / "meta" / "modality.json"
+    path.write_text(json.dumps({"state": ["eef_pos"], "action": {}}))
+    assert f"{path}: 'state' must map each part to" in load_error(v21, state_key="state.eef_pos")
+
+
+def test_hdf5_rewards_stored_as_strings(tmp_path):
+    path = write_robomimic_hdf5(tmp_path / "strings.hdf5", make_hdf5_episodes([0, 1]))
+    with h5py.File(path, "a") as handle:
+        n = len(handle["data/demo_1/rewards"])
+        del handle["data/demo_1/rewards"]
+        handle["data/demo_1"].create_dataset("rewards", data=np.array([b"0.0"] * n))
+    message = load_error(path)
+    assert f"{path}: data/demo_1/rewards has dtype |S3, which is not numeric" in message
+    assert "not numeric" in load_error(path, reward_key=None)  # success is derived from them
+
+
+def test_hdf5_dataset_where_a_demo_group_should_be(tmp_path):
+    path = write_robomimic_hdf5(tmp_path / "flat.hdf5", make_hdf5_episodes([0, 1]))
+    with h5py.File(path, "a") as handle:
+        del handle["data/demo_1"]
+        handle["data"].create_dataset("demo_1", data=np.zeros((4, 7)))
+    assert f"{path}: data/demo_1 is a Dataset, expected a demo group" in load_error(path)
+    with pytest.raises(DeasError, match="data/demo_1 is a Dataset"):
+        list_keys(path)
+    path = write_robomimic_hdf5(tmp_path / "nested.hdf5", make_hdf5_episodes([0, 1]))
+    with h5py.File(path, "a") as handle:
+        del handle["data/demo_1/actions"]
+        handle["data/demo_1"].create_group("actions")
+    assert f"{path}: data/demo_1/actions is a Group, expected a dataset" in load_error(path)

@@ -34,6 +34,7 @@ from deas_vla.data.keys import (
     DEFAULT_STATE_KEY,
     DEFAULT_SUCCESS_KEY,
     FLAGS,
+    as_flags,
     check_finite,
     split_keys,
 )
@@ -98,6 +99,12 @@ def _demos(handle: h5py.File, path: Path) -> tuple[h5py.Group, list[tuple[int, s
     demos = sorted(
         (int(m.group(1)), name) for name in data.keys() if (m := re.fullmatch(r"demo_(\d+)", name))
     )
+    for _, name in demos:
+        if not isinstance(data.get(name), h5py.Group):
+            raise DeasError(
+                f"{path}: data/{name} is a {type(data.get(name)).__name__}, expected a demo group; "
+                f"expected the layout {_LAYOUT}"
+            )
     return data, demos
 
 
@@ -176,7 +183,7 @@ def _read(handle: h5py.File, path: Path, spec: KeySpec) -> Rollouts:
     parts: dict[str, list[np.ndarray]] = {role: [] for role in plan}
     first_shapes: dict[str, tuple[int, ...]] = {}
     lengths, tasks = [], []
-    for _, name in demos:
+    for number, name in demos:
         group = data[name]
         frames = None
         cache: dict[str, np.ndarray] = {}
@@ -185,12 +192,7 @@ def _read(handle: h5py.File, path: Path, spec: KeySpec) -> Rollouts:
             for item in names:
                 dataset = "rewards" if item == "rewards>0" else item
                 if dataset not in cache:
-                    try:
-                        cache[dataset] = np.asarray(group[dataset][()])
-                    except KeyError as exc:
-                        raise DeasError(
-                            f"{path}: data/{name} has no '{dataset}' (data/{first_name} has it)"
-                        ) from exc
+                    cache[dataset] = _read_dataset(group, dataset, path, name, first_name)
                 values = cache[dataset]
                 if values.ndim == 0:
                     raise DeasError(
@@ -203,8 +205,16 @@ def _read(handle: h5py.File, path: Path, spec: KeySpec) -> Rollouts:
                         f"{path}: data/{name}/{dataset} has {len(values)} frames but data/{name}/"
                         f"{plan['action'][0]} has {frames}"
                     )
-                pieces.append(values > 0 if item == "rewards>0" else values)
+                if item == "rewards>0":
+                    _check_numeric(values, path, name, dataset)
+                    check_finite(values, dataset, path, np.full(len(values), number), np.arange(len(values)))
+                    values = values > 0
+                pieces.append(values)
             values = _combine(role, names, pieces, path, name)
+            if role in ("success", "done"):
+                values = as_flags(
+                    values, names[0], path, np.full(len(values), number), np.arange(len(values))
+                )
             shape = values.shape[1:]
             if first_shapes.setdefault(role, shape) != shape:
                 raise DeasError(
@@ -254,7 +264,31 @@ def _read(handle: h5py.File, path: Path, spec: KeySpec) -> Rollouts:
     )
 
 
+def _read_dataset(group: h5py.Group, name: str, path: Path, demo: str, first_demo: str) -> np.ndarray:
+    """``data/<demo>/<name>`` as an array; DeasError when it is missing or not a dataset."""
+    import h5py
+
+    node = group.get(name)
+    if node is None:
+        raise DeasError(f"{path}: data/{demo} has no '{name}' (data/{first_demo} has it)")
+    if not isinstance(node, h5py.Dataset):
+        raise DeasError(f"{path}: data/{demo}/{name} is a {type(node).__name__}, expected a dataset")
+    return np.asarray(node[()])
+
+
+def _check_numeric(values: np.ndarray, path: Path, demo: str, name: str) -> None:
+    if values.dtype.kind not in "fiub":
+        raise DeasError(
+            f"{path}: data/{demo}/{name} has dtype {values.dtype}, which is not numeric (store numbers, not strings)"
+        )
+
+
 def _combine(role: str, names: list[str], pieces: list[np.ndarray], path: Path, demo: str) -> np.ndarray:
+    """One role's values of one demo: ``(N, D)`` float32 for action/state/embedding, ``(N,)``
+    float32 for reward, ``(N,)`` as stored for success / done (the caller makes them bool), the
+    pieces side by side for extra keys. Every piece must be numeric."""
+    for item, piece in zip(names, pieces, strict=True):
+        _check_numeric(piece, path, demo, "rewards" if item == "rewards>0" else item)
     if role in ("reward", "success", "done"):
         values = pieces[0]
         if values.ndim > 1 and int(np.prod(values.shape[1:])) != 1:
@@ -262,13 +296,8 @@ def _combine(role: str, names: list[str], pieces: list[np.ndarray], path: Path, 
                 f"{path}: data/{demo}/{names[0]} has shape {list(values.shape[1:])} per frame, expected a scalar"
             )
         values = values.reshape(len(values))
-        if role == "reward":
-            return values.astype(np.float32, copy=False)
-        return values if values.dtype == bool else values != 0
+        return values.astype(np.float32, copy=False) if role == "reward" else values
     if role in ("action", "state", "embedding"):
-        for item, piece in zip(names, pieces, strict=True):
-            if piece.dtype.kind not in "fiub":
-                raise DeasError(f"{path}: data/{demo}/{item} has dtype {piece.dtype}, which is not numeric")
         flat = [_rows(p).astype(np.float32, copy=False) for p in pieces]
         return flat[0] if len(flat) == 1 else np.concatenate(flat, axis=1)
     if len(pieces) == 1:

@@ -32,7 +32,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from deas_vla.data.episodes import Rollouts
-from deas_vla.data.keys import FLAGS, check_finite, split_keys
+from deas_vla.data.keys import FLAGS, as_flags, check_finite, split_keys
 from deas_vla.errors import DeasError
 
 if TYPE_CHECKING:
@@ -87,6 +87,15 @@ class _Folder:
         self.fps = float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
         self.modality_path = root / "meta" / "modality.json"
         self.modality = _read_json(self.modality_path) if self.modality_path.is_file() else None
+        for group in _MODALITY_DEFAULT_COLUMN:
+            parts = (self.modality or {}).get(group)
+            if parts is not None and not (
+                isinstance(parts, dict) and all(isinstance(e, dict) for e in parts.values())
+            ):
+                raise DeasError(
+                    f'{self.modality_path}: \'{group}\' must map each part to {{"start": i, "end": j}}, '
+                    f"found {json.dumps(parts)[:80]}"
+                )
 
     def modality_part(self, name: str) -> tuple[str, int, int] | None:
         """``"state.eef_pos"`` -> ``(column, start, end)`` from modality.json, or ``None``."""
@@ -149,7 +158,10 @@ def read_lerobot(root: Path, spec: KeySpec) -> Rollouts:
                     f"inconsistent {role} dims for key '{_key_of(slices)}': {path} has {list(shape)}, "
                     f"{seen[1]} has {list(seen[0])}"
                 )
-            check_finite(values, _key_of(slices), path, episode, frame)
+            if role in ("success", "done"):
+                values = as_flags(values, _key_of(slices), path, episode, frame)
+            else:
+                check_finite(values, _key_of(slices), path, episode, frame)
             parts[role].append(values)
         episode_parts.append(episode)
         frame_parts.append(frame)
@@ -233,7 +245,37 @@ def read_info(root: Path) -> dict:
         raise DeasError(f"{info_path}: cannot read JSON ({exc})") from exc
     if not isinstance(info, dict) or not isinstance(info.get("features"), dict):
         raise DeasError(f"{info_path}: not a LeRobot info.json (no 'features' mapping)")
+    for name, feature in info["features"].items():
+        if not isinstance(feature, dict):
+            raise DeasError(
+                f"{info_path}: feature '{name}' is {json.dumps(feature)}, expected a mapping with "
+                "'dtype' and 'shape'"
+            )
+        shape = feature.get("shape")
+        if shape is not None and not (
+            isinstance(shape, list)
+            and all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)
+        ):
+            raise DeasError(
+                f"{info_path}: feature '{name}' has shape {json.dumps(shape)}, expected a list of sizes like [3]"
+            )
+        if not isinstance(feature.get("dtype", ""), str):
+            raise DeasError(
+                f"{info_path}: feature '{name}' has dtype {json.dumps(feature['dtype'])}, expected a string"
+            )
     return info
+
+
+def chunks_size(info: dict, root: Path) -> int:
+    """Episodes per chunk folder of a v2.1 layout (``chunks_size`` of ``meta/info.json``, default 1000)."""
+    value = info.get("chunks_size", 1000)
+    if value is None:
+        return 1000
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise DeasError(
+            f"{root / 'meta' / 'info.json'}: 'chunks_size' is {json.dumps(value)}, expected a positive integer"
+        )
+    return value
 
 
 def _read_json(path: Path) -> dict:
@@ -363,11 +405,11 @@ def _data_files(folder: _Folder, meta: _EpisodesMeta | None) -> list[Path]:
     template = str(
         folder.info.get("data_path") or "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     )
-    chunks_size = int(folder.info.get("chunks_size") or 1000)
+    chunk = chunks_size(folder.info, folder.root)
     files = []
     for episode in np.sort(meta.ids):
         try:
-            relative = template.format(episode_chunk=int(episode) // chunks_size, episode_index=int(episode))
+            relative = template.format(episode_chunk=int(episode) // chunk, episode_index=int(episode))
         except (KeyError, IndexError, ValueError) as exc:
             raise DeasError(
                 f"{folder.root / 'meta' / 'info.json'}: bad data_path template {template!r}"
@@ -383,7 +425,7 @@ def _episode_tasks(
     folder: _Folder, meta: _EpisodesMeta | None, ids: np.ndarray, first_task_index: np.ndarray | None
 ) -> list[str]:
     if first_task_index is not None:
-        table = _read_task_table(folder)
+        table = read_task_table(folder.root, folder.version)
         if table is not None:
             missing = sorted(set(first_task_index.tolist()) - set(table))
             if missing:
@@ -397,9 +439,10 @@ def _episode_tasks(
     return [""] * len(ids)
 
 
-def _read_task_table(folder: _Folder) -> dict[int, str] | None:
-    if folder.version == "v3.0":
-        path = folder.root / "meta" / "tasks.parquet"
+def read_task_table(root: Path, version: str) -> dict[int, str] | None:
+    """``{task_index: task}`` of a LeRobot folder of ``version`` (``None`` when it has no tasks table)."""
+    if version == "v3.0":
+        path = root / "meta" / "tasks.parquet"
         if not path.is_file():
             return None
         handle = _open_parquet(path)
@@ -415,7 +458,7 @@ def _read_task_table(folder: _Folder) -> dict[int, str] | None:
                 strict=True,
             )
         )
-    path = folder.root / "meta" / "tasks.jsonl"
+    path = root / "meta" / "tasks.jsonl"
     if not path.is_file():
         return None
     try:
@@ -550,7 +593,8 @@ def _assemble(
     check_info: bool,
 ) -> np.ndarray:
     """One role's values of one file: ``(N, D)`` float32 for action/state/embedding, ``(N,)`` for
-    reward (float32) / success / done (bool), native dtype for extra keys.
+    reward (float32) and success / done (as stored: the caller checks and converts them to bool),
+    native dtype for extra keys.
 
     With ``check_info`` the per-frame shape must match ``meta/info.json`` (done for the first
     file; later files are compared with the first one)."""
@@ -586,9 +630,7 @@ def _assemble(
                 "expected a scalar"
             )
         values = values.reshape(len(values))
-        if role == "reward":
-            return values.astype(np.float32, copy=False)
-        return values if values.dtype == bool else values != 0
+        return values.astype(np.float32, copy=False) if role == "reward" else values
     if role in _MATRIX_ROLES:
         pieces = [_rows(p).astype(np.float32, copy=False) for p in pieces]
         return pieces[0] if len(pieces) == 1 else np.concatenate(pieces, axis=1)

@@ -66,9 +66,10 @@ class LeRobotFrames:
                 "use a state:<keys> encoder for it"
             )
         self.info = read_info(self.root)
-        self.fps = float(self.info.get("fps") or 0.0)
-        if self.fps <= 0:
-            raise DeasError(f"{self.root}/meta/info.json: no positive 'fps'")
+        fps = self.info.get("fps")
+        if not isinstance(fps, (int, float)) or isinstance(fps, bool) or not 0 < fps < float("inf"):
+            raise DeasError(f"{self.root}/meta/info.json: 'fps' is {fps!r}, expected a positive number")
+        self.fps = float(fps)
         feats = self.info["features"]
         self.video_keys = [k for k, f in feats.items() if f.get("dtype") == "video"]
         self.image_keys = [k for k, f in feats.items() if f.get("dtype") == "image"]
@@ -135,6 +136,9 @@ class LeRobotFrames:
         fr = np.concatenate(cols["frame_index"]).astype(np.int64)
         order = np.lexsort((fr, ep))
         task_idx = np.concatenate(cols["task_index"]).astype(np.int64)[order]
+        unknown = sorted(set(task_idx[task_idx >= 0].tolist()) - set(tasks))
+        if unknown:
+            raise DeasError(f"{self.root}/meta: no task with task_index {unknown[0]} in the tasks table")
         return FrameRows(
             episode_index=ep[order],
             frame_index=fr[order],
@@ -146,28 +150,9 @@ class LeRobotFrames:
         )
 
     def _task_names(self) -> dict[int, str]:
-        import json
+        from deas_vla.data.lerobot import read_task_table
 
-        import pyarrow.parquet as pq
-
-        meta = self.root / "meta"
-        if (meta / "tasks.parquet").is_file():
-            table = pq.read_table(meta / "tasks.parquet").to_pydict()
-            if "task" in table and "task_index" in table:
-                return {int(i): str(t) for i, t in zip(table["task_index"], table["task"], strict=True)}
-            if "__index_level_0__" in table:  # pandas index holding the task string
-                return {
-                    int(i): str(t)
-                    for i, t in zip(table["task_index"], table["__index_level_0__"], strict=True)
-                }
-        if (meta / "tasks.jsonl").is_file():
-            out = {}
-            for line in (meta / "tasks.jsonl").read_text().splitlines():
-                if line.strip():
-                    rec = json.loads(line)
-                    out[int(rec["task_index"])] = str(rec["task"])
-            return out
-        return {}
+        return read_task_table(self.root, "v3.0" if self.format == "lerobot-v3" else "v2.1") or {}
 
     # ---- frames ----------------------------------------------------------------------------------
     def episode_frames(self, e: int, key: str) -> np.ndarray:
@@ -198,11 +183,15 @@ class LeRobotFrames:
                 f"{self.root}/meta/info.json: camera '{key}' is a video but 'video_path' is missing"
             )
         if self.format == "lerobot-v2.1":
-            chunks = int(self.info.get("chunks_size") or 1000)
+            from deas_vla.data.lerobot import chunks_size
+
+            chunks = chunks_size(self.info, self.root)
             return {
                 int(ep): (
                     self.root
-                    / template.format(episode_chunk=int(ep) // chunks, video_key=key, episode_index=int(ep)),
+                    / self._video_path(
+                        template, episode_chunk=int(ep) // chunks, video_key=key, episode_index=int(ep)
+                    ),
                     0.0,
                 )
                 for ep in self.episode_ids
@@ -222,11 +211,21 @@ class LeRobotFrames:
             for ep, chunk, file, start in zip(
                 table["episode_index"], *(table[n] for n in names), strict=True
             ):
-                path = self.root / template.format(
-                    video_key=key, chunk_index=int(chunk), file_index=int(file)
+                if any(v is None for v in (ep, chunk, file, start)):
+                    raise DeasError(f"{f}: episode {ep} has no video entry ({', '.join(names)}) for '{key}'")
+                path = self.root / self._video_path(
+                    template, video_key=key, chunk_index=int(chunk), file_index=int(file)
                 )
                 out[int(ep)] = (path, float(start))
         return out
+
+    def _video_path(self, template: str, **fields: object) -> str:
+        try:
+            return template.format(**fields)
+        except (KeyError, IndexError, ValueError) as exc:
+            raise DeasError(
+                f"{self.root}/meta/info.json: bad video_path template {template!r} (fields: {sorted(fields)})"
+            ) from exc
 
     def _image_column_frames(self, rows: slice, key: str) -> np.ndarray:
         import pyarrow.parquet as pq
