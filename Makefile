@@ -13,7 +13,9 @@ PYTEST_ARGS ?=
 .PHONY: setup demo test test-full test-core lint bench clean
 
 $(VENV)/.installed: pyproject.toml
-	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (lerobot 0.6.1 needs it); set PY312=/path/to/python3.12"; exit 2; }
+	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (lerobot 0.6.1 needs it). Install it with"; \
+		echo "  pyenv install 3.12 && pyenv local 3.12      (or on Debian/Ubuntu: sudo apt-get install python3.12 python3.12-venv)"; \
+		echo "then rerun, or set PY312=/path/to/python3.12"; exit 2; }
 	$(PY312) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q -e '.[all]'
@@ -21,7 +23,7 @@ $(VENV)/.installed: pyproject.toml
 
 # The core alone on Python 3.11 and the CPU torch wheel, without lerobot/robosuite/transformers.
 $(CORE_VENV)/.installed: pyproject.toml
-	@test -n "$(PY311)" || { echo "error: Python 3.11 not found; set PY311=/path/to/python3.11"; exit 2; }
+	@test -n "$(PY311)" || { echo "error: Python 3.11 not found; set PY311=/path/to/python3.11 (pyenv install 3.11)"; exit 2; }
 	$(PY311) -m venv $(CORE_VENV)
 	$(CORE_VENV)/bin/pip install -q --upgrade pip
 	$(CORE_VENV)/bin/pip install -q 'torch==2.13.0'
@@ -33,7 +35,16 @@ setup: $(VENV)/.installed
 demo: $(VENV)/.installed
 	MUJOCO_GL=egl $(VENV)/bin/deas-vla demo --quick
 
-test: test-full test-core
+# CI (.ci/run sets DEAS_REQUIRE_CORE=1) always runs the core on Python 3.11 + CPU torch; a user's
+# `make test` skips it with one line when Python 3.11 is missing, since the full suite does not need it.
+test: test-full
+ifneq ($(PY311),)
+	$(MAKE) test-core
+else ifeq ($(DEAS_REQUIRE_CORE),1)
+	@echo "error: Python 3.11 not found, and CI requires the core run on it; set PY311=/path/to/python3.11"; exit 2
+else
+	@echo "make test: skipping the core run on Python 3.11 + CPU torch (no python3.11 here; CI runs it)"
+endif
 
 test-full: $(VENV)/.installed
 	MUJOCO_GL=egl $(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
