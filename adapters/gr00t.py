@@ -46,8 +46,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from deas_vla.adapters.base import PolicyAdapter, masked_mean, seeded_global_rng, weights_digest
+from deas_vla.adapters.base import PolicyAdapter, seeded_global_rng, weights_digest
 from deas_vla.errors import DeasError
+from deas_vla.pooling import masked_mean
 
 
 def _has_fast_path(policy: Any) -> bool:

@@ -29,9 +29,9 @@ from typing import Any
 
 import torch
 
-from deas_vla.adapters.base import masked_mean
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError, require
+from deas_vla.pooling import masked_mean
 
 _PROCESSOR_FILES = (
     "preprocessor_config.json",

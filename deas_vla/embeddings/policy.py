@@ -51,7 +51,7 @@ class PolicyEncoder(Encoder):
         obs_builder: ObsBuilder | None = None,
         **adapter_kwargs: Any,
     ) -> None:
-        from deas_vla.adapters.base import as_adapter
+        from deas_vla.adapters.factory import as_adapter
 
         self.adapter = as_adapter(policy, **adapter_kwargs)
         fp = self.adapter.embedding_fingerprint()
