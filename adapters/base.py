@@ -2,10 +2,9 @@
 
 An adapter turns one observation batch into ``N`` candidate action chunks per observation, in the
 policy's own (unnormalised) action space, and optionally exposes the policy's backbone embedding
-and the robot's proprioception for the critic. :func:`as_adapter` wraps a LeRobot
-``PreTrainedPolicy``, a GR00T-style policy (``get_action(obs) -> {"action.<part>": ...}``) or a
-plain callable ``f(obs, n) -> (N, H, A)`` in the right adapter; it never imports lerobot or
-Isaac-GR00T to decide.
+and the robot's state for the critic. This module holds the base class and the helpers the
+adapter families share; it imports none of them (the factory that picks one,
+:func:`deas_vla.adapters.factory.as_adapter`, sits above them).
 
 This module imports torch only.
 """
@@ -14,8 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
-import sys
+import operator
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
 from typing import Any
@@ -85,7 +83,7 @@ class PolicyAdapter(ABC):
             )
         parts = []
         for k in keys:
-            x = torch.as_tensor(obs[k]).float()
+            x = as_float_tensor(obs[k], f"observation {k!r}")
             if x.ndim == 1:
                 x = x.unsqueeze(0)
             elif x.ndim == 3:
@@ -164,14 +162,55 @@ def repeat_batch(batch: Mapping[str, Any], n: int, batch_size: int) -> dict[str,
     return out
 
 
-def check_chunks(chunks: torch.Tensor, batch: int | None, n: int, who: str) -> torch.Tensor:
-    """Check an adapter's output is ``(B, N, H, A)`` with the expected ``B`` and ``N``."""
-    if not torch.is_tensor(chunks) or chunks.ndim != 4:
-        shape = tuple(chunks.shape) if hasattr(chunks, "shape") else type(chunks).__name__
-        raise DeasError(f"{who} returned candidates of shape {shape}, expected (B, N, H, A)")
-    if chunks.shape[1] != n or (batch is not None and chunks.shape[0] != batch):
+def as_integer(value: Any) -> int | None:
+    """``value`` as an ``int`` when it is integer-like (a Python, numpy or one-element torch integer),
+    else ``None``. Bools are not integers here, nor floats such as ``2.0``."""
+    if isinstance(value, bool) or str(getattr(value, "dtype", "")) in ("bool", "torch.bool"):
+        return None
+    try:
+        return operator.index(value)
+    except TypeError:
+        return None
+
+
+def as_float_tensor(value: Any, what: str) -> torch.Tensor:
+    """``value`` (a tensor, numpy array or nested list of real numbers) as a float32 tensor.
+
+    Anything else (strings, object arrays, ragged lists, complex numbers) is a :class:`DeasError`
+    naming ``what``.
+    """
+    try:
+        x = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise DeasError(f"{what} ({type(value).__name__}) is not an array of real numbers ({exc})") from exc
+    if x.is_complex():
+        raise DeasError(f"{what} holds complex numbers ({x.dtype}), expected real numbers")
+    return x.float()
+
+
+def check_chunks(
+    chunks: Any,
+    n: int,
+    who: str,
+    batch: int | None = None,
+    chunk_size: int | None = None,
+    action_dim: int | None = None,
+) -> torch.Tensor:
+    """Check an adapter's output is ``(B, N, H, A)`` with ``N = n`` and the ``B``, ``H``, ``A`` given.
+
+    The message spells out the expected shape with every size that is known (``B``, ``H``, ``A``
+    stand for the others).
+    """
+    known = (batch, n, chunk_size, action_dim)
+    wanted = ", ".join(str(v) if v is not None else name for v, name in zip(known, "BNHA", strict=True))
+    shape = tuple(chunks.shape) if hasattr(chunks, "shape") else type(chunks).__name__
+    if (
+        not torch.is_tensor(chunks)
+        or chunks.ndim != 4
+        or any(v is not None and v != got for v, got in zip(known, chunks.shape, strict=True))
+    ):
         raise DeasError(
-            f"{who} returned candidates of shape {tuple(chunks.shape)}, expected ({batch}, {n}, H, A)"
+            f"{who} returned candidates of shape {shape}, expected ({wanted}) (n = {n} candidates per observation)"
         )
     return chunks
 
@@ -193,70 +232,3 @@ def weights_digest(*modules: torch.nn.Module, values_per_tensor: int = 256) -> s
                 head = head.to(torch.bfloat16)
             h.update(head.to(torch.float64).numpy().tobytes())
     return h.hexdigest()[:16]
-
-
-def canonical(fingerprint: Mapping[str, Any] | None) -> str:
-    """A fingerprint as sorted JSON, so tuples and lists or key order do not matter."""
-    return json.dumps(fingerprint, sort_keys=True, default=str)
-
-
-def masked_mean(tokens: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
-    """Mean over valid tokens: ``(B, L, D), (B, L) bool -> (B, D)`` float32."""
-    tokens = tokens.float()
-    if mask is None:
-        return tokens.mean(dim=1)
-    m = mask.to(tokens.dtype).unsqueeze(-1)
-    return (tokens * m).sum(dim=1) / m.sum(dim=1).clamp_min(1.0)
-
-
-# ---- auto-wrapping ------------------------------------------------------------------------------
-def _is_lerobot_policy(policy: Any) -> bool:
-    """``isinstance(policy, PreTrainedPolicy)`` without importing lerobot when it is not loaded."""
-    pretrained = sys.modules.get("lerobot.policies.pretrained")
-    if pretrained is not None and isinstance(policy, pretrained.PreTrainedPolicy):
-        return True
-    return any(
-        cls.__name__ == "PreTrainedPolicy" and cls.__module__.startswith("lerobot.")
-        for cls in type(policy).__mro__
-    )
-
-
-def _is_gr00t_policy(policy: Any) -> bool:
-    """Isaac-GR00T's ``BasePolicy`` contract: ``get_action(obs)`` plus ``get_modality_config()`` or a GR00T class."""
-    if not callable(getattr(policy, "get_action", None)):
-        return False
-    names = {cls.__name__ for cls in type(policy).__mro__}
-    return callable(getattr(policy, "get_modality_config", None)) or bool(
-        names & {"Gr00tPolicy", "RobotInferenceClient", "BasePolicy"}
-    )
-
-
-def as_adapter(policy: Any, **kwargs: Any) -> PolicyAdapter:
-    """Wrap ``policy`` in the adapter of its family; an adapter instance is returned as is.
-
-    ``kwargs`` go to the adapter: LeRobot takes ``preprocessor=``, ``postprocessor=`` (and
-    ``pretrained_path=``); GR00T-style takes ``action_keys=``, ``state_keys=``; a callable takes
-    ``action_dim=``, ``chunk_size=``.
-    """
-    if isinstance(policy, PolicyAdapter):
-        if kwargs:
-            raise DeasError(
-                f"{policy.name} is already an adapter; adapter options {sorted(kwargs)} cannot be applied"
-            )
-        return policy
-    if _is_lerobot_policy(policy):
-        from deas_vla.adapters.lerobot import make_lerobot_adapter
-
-        return make_lerobot_adapter(policy, **kwargs)
-    if _is_gr00t_policy(policy):
-        from deas_vla.adapters.gr00t import make_gr00t_adapter
-
-        return make_gr00t_adapter(policy, **kwargs)
-    if callable(policy):
-        from deas_vla.adapters.callable import CallableAdapter
-
-        return CallableAdapter(policy, **kwargs)
-    raise DeasError(
-        f"cannot wrap a {type(policy).__module__}.{type(policy).__name__}: expected a LeRobot PreTrainedPolicy, "
-        "a GR00T-style policy with get_action(obs), a callable f(obs, n) -> (N, H, A) or a PolicyAdapter"
-    )

@@ -22,6 +22,7 @@ raw observation and uses the result as the environment action (no separate postp
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections import deque
 from dataclasses import dataclass
@@ -29,9 +30,11 @@ from typing import Any
 
 import torch
 
-from deas_vla.adapters.base import PolicyAdapter, as_adapter, canonical
+from deas_vla.adapters.base import PolicyAdapter, as_float_tensor, as_integer, check_chunks
+from deas_vla.adapters.factory import as_adapter
 from deas_vla.critic import Critic
 from deas_vla.errors import DeasError
+from deas_vla.fingerprint import canonical, check_fingerprint
 
 SELECTIONS = ("greedy", "softmax")
 
@@ -56,16 +59,31 @@ def _fingerprint_of(encoder: Any) -> Any:
     return fp() if callable(fp) else fp
 
 
-def _mismatch(expected: dict[str, Any], actual: Any) -> str | None:
-    """What differs between two embedding fingerprints (``None`` when they describe the same features).
+def _temperature(value: Any) -> float:
+    """``value`` as a float when it is a real number (Python, numpy or one-element torch), else a DeasError."""
+    if not isinstance(value, (str, bytes, bool)) and str(getattr(value, "dtype", "")) not in (
+        "bool",
+        "torch.bool",
+    ):
+        try:
+            return float(value)
+        except (TypeError, ValueError, RuntimeError):
+            pass
+    raise DeasError(f"temperature must be a real number (> 0 for softmax selection), got {value!r}")
 
-    Uses the embeddings package's rule (where a model folder lies is not compared).
-    """
-    if not isinstance(actual, dict):
-        return f"fingerprint is {actual!r}, not a dict"
-    from deas_vla.embeddings.base import fingerprint_mismatch
 
-    return fingerprint_mismatch(expected, actual)
+def _seeded(generator: Any) -> torch.Generator | None:
+    """A ``torch.Generator`` from a generator, an integer seed (Python or numpy) or ``None``."""
+    if generator is None or isinstance(generator, torch.Generator):
+        return generator
+    seed = as_integer(generator)
+    if seed is None:
+        raise DeasError(
+            f"generator must be a torch.Generator, an integer seed or None, got {type(generator).__name__} {generator!r}"
+        )
+    if not -(2**63) <= seed < 2**64:
+        raise DeasError(f"generator seed {seed} is outside torch's seed range [-2**63, 2**64)")
+    return torch.Generator().manual_seed(seed)
 
 
 class ValueGuidedSampler:
@@ -84,7 +102,7 @@ class ValueGuidedSampler:
         encoder: the embedding encoder the critic was trained with, when its fingerprint's source is
             neither ``"column"`` nor ``"policy"`` (an object with ``.fingerprint`` and
             ``.encode_observation(obs) -> (B, D)``).
-        **adapter_kwargs: passed to :func:`~deas_vla.adapters.base.as_adapter` (LeRobot:
+        **adapter_kwargs: passed to :func:`~deas_vla.adapters.factory.as_adapter` (LeRobot:
             ``preprocessor=``, ``postprocessor=``; GR00T: ``action_keys=``, ``state_keys=``).
     """
 
@@ -100,38 +118,30 @@ class ValueGuidedSampler:
         encoder: Any = None,
         **adapter_kwargs: Any,
     ) -> None:
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        count = as_integer(n)
+        if count is None or count < 1:
             raise DeasError(f"n must be an integer >= 1 (candidates per observation), got {n!r}")
-        if selection not in SELECTIONS:
+        if not isinstance(selection, str) or selection not in SELECTIONS:
             raise DeasError(f"selection must be one of {list(SELECTIONS)}, got {selection!r}")
-        temperature = float(temperature)
-        if selection == "softmax" and not (temperature > 0 and temperature < float("inf")):
+        temperature = _temperature(temperature)
+        if selection == "softmax" and not (0 < temperature < math.inf):
             raise DeasError(f"softmax selection needs a finite temperature > 0, got {temperature}")
         if not isinstance(critic, Critic):
             raise DeasError(f"critic must be a deas_vla.Critic, got {type(critic).__name__}")
         self.critic = critic.eval()
         self.adapter: PolicyAdapter = as_adapter(policy, **adapter_kwargs)
-        self.n, self.selection, self.temperature = n, selection, temperature
+        self.n, self.selection, self.temperature = count, selection, temperature
         self.horizon = critic.config.horizon
         self._check_policy_shape(self.adapter.action_dim, self.adapter.chunk_size)
         own = self.adapter.default_execute_steps
         default_steps = min(self.horizon, own) if own else self.horizon
-        self.execute_steps = default_steps if execute_steps is None else execute_steps
-        if (
-            isinstance(self.execute_steps, bool)
-            or not isinstance(self.execute_steps, int)
-            or not (1 <= self.execute_steps <= self.horizon)
-        ):
+        steps = default_steps if execute_steps is None else as_integer(execute_steps)
+        if steps is None or not (1 <= steps <= self.horizon):
             raise DeasError(
                 f"execute_steps must be an integer in [1, {self.horizon}] (the critic's horizon H), got {execute_steps!r}"
             )
-        if isinstance(generator, int) and not isinstance(generator, bool):
-            generator = torch.Generator().manual_seed(generator)
-        if generator is not None and not isinstance(generator, torch.Generator):
-            raise DeasError(
-                f"generator must be a torch.Generator, an int seed or None, got {type(generator).__name__}"
-            )
-        self.generator: torch.Generator | None = generator
+        self.execute_steps = steps
+        self.generator: torch.Generator | None = _seeded(generator)
         self._embedding_mode, self._embedding_arg = self._resolve_embedding(encoder)
         self._queue: deque[torch.Tensor] = deque()
         self._warned_identical = False
@@ -173,12 +183,12 @@ class ValueGuidedSampler:
             )
         if encoder is not None:
             efp = _fingerprint_of(encoder)
-            diff = _mismatch(fp, efp)
-            if diff:
-                raise DeasError(
-                    f"embedding mismatch ({diff}): the critic was trained on {canonical(fp)} but the encoder "
-                    f"given produces {canonical(efp)}"
-                )
+            check_fingerprint(
+                fp,
+                efp,
+                f"embedding mismatch: the critic was trained on {canonical(fp)} but the encoder given produces "
+                f"{canonical(efp)}",
+            )
             if not callable(getattr(encoder, "encode_observation", None)):
                 raise DeasError(f"encoder {type(encoder).__name__} has no encode_observation(obs) method")
             return "encoder", encoder
@@ -195,15 +205,15 @@ class ValueGuidedSampler:
                     f"embedding mismatch: the critic was trained on the policy embedding {canonical(fp)} but "
                     f"{self.adapter.name} has no backbone embedding"
                 )
-            diff = _mismatch(fp, afp)
-            if diff:
-                raise DeasError(
-                    f"embedding mismatch ({diff}): the critic was trained on {canonical(fp)} but "
-                    f"{self.adapter.name} produces {canonical(afp)}"
-                )
+            check_fingerprint(
+                fp,
+                afp,
+                f"embedding mismatch: the critic was trained on {canonical(fp)} but {self.adapter.name} produces "
+                f"{canonical(afp)}",
+            )
             return "policy", None
         # a state encoder, or an HF encoder whose weights are on this machine: rebuild it from the record
-        from deas_vla.embeddings.base import encoder_from_fingerprint
+        from deas_vla.embeddings.factory import encoder_from_fingerprint
 
         try:
             return "encoder", encoder_from_fingerprint(fp)
@@ -214,7 +224,22 @@ class ValueGuidedSampler:
             ) from exc
 
     # ---- one decision -------------------------------------------------------------------------
+    def _rows(self, x: torch.Tensor, batch: int, dim: int, what: str) -> torch.Tensor:
+        """Check a critic input is ``(batch, dim)`` (one row per observation) and finite."""
+        if x.ndim != 2 or x.shape[1] != dim:
+            raise DeasError(f"{what} has shape {tuple(x.shape)}, the critic expects ({batch}, {dim})")
+        if x.shape[0] != batch:
+            raise DeasError(
+                f"{what} has shape {tuple(x.shape)}: {x.shape[0]} observation(s), but {self.adapter.name} returned "
+                f"candidates for {batch}; the critic expects ({batch}, {dim})"
+            )
+        bad = (~torch.isfinite(x)).any(dim=1)
+        if bad.any():
+            raise DeasError(f"{what} holds NaN or inf (observation {int(bad.nonzero()[0, 0])} of the batch)")
+        return x
+
     def _embedding(self, obs: Any, batch: int) -> torch.Tensor:
+        """The critic's embedding input ``(B, D)``, from an observation column or the encoder."""
         mode, arg = self._embedding_mode, self._embedding_arg
         if mode == "column":
             if not hasattr(obs, "keys") or arg not in obs:
@@ -222,25 +247,22 @@ class ValueGuidedSampler:
                 raise DeasError(
                     f"observation has no key {arg!r}, the embedding column the critic was trained on; it has {have}"
                 )
-            emb = torch.as_tensor(obs[arg]).float()
-            emb = emb.reshape(1, -1) if emb.ndim == 1 else emb.flatten(1)
+            what = f"embedding column {arg!r}"
+            emb = as_float_tensor(obs[arg], what)
+            emb = emb.reshape(1, -1) if emb.ndim <= 1 else emb.flatten(1)
         else:  # encoder
-            emb = torch.as_tensor(arg.encode_observation(obs)).float()
-        dim = self.critic.config.embedding_dim
-        if emb.ndim != 2 or emb.shape != (batch, dim):
-            raise DeasError(f"embedding has shape {tuple(emb.shape)}, the critic expects ({batch}, {dim})")
-        return emb
+            what = f"the embedding from {type(arg).__name__}.encode_observation"
+            emb = as_float_tensor(arg.encode_observation(obs), what)
+        return self._rows(emb, batch, self.critic.config.embedding_dim, what)
 
     def _state(self, obs: Any, batch: int) -> torch.Tensor:
+        """The critic's state input ``(B, P)`` read by the adapter under the critic's ``state_key``."""
         cfg = self.critic.config
         if cfg.state_dim == 0:
             return torch.zeros(batch, 0)
-        p = self.adapter.state(obs, cfg.state_key)
-        if p.shape != (batch, cfg.state_dim):
-            raise DeasError(
-                f"proprioception {cfg.state_key!r} has shape {tuple(p.shape)}, the critic expects ({batch}, {cfg.state_dim})"
-            )
-        return p
+        return self._rows(
+            self.adapter.state(obs, cfg.state_key), batch, cfg.state_dim, f"state {cfg.state_key!r}"
+        )
 
     def _select(self, scores: torch.Tensor) -> torch.Tensor:
         if self.selection == "greedy":
@@ -252,37 +274,44 @@ class ValueGuidedSampler:
     @torch.no_grad()
     def sample(self, obs: Any) -> SampleResult:
         """Draw ``n`` candidates for each observation of the batch, score them and choose."""
+        name = self.adapter.name
         if self._embedding_mode == "policy":
             chunks, emb = self.adapter.sample_and_embed(obs, self.n, self.generator)
         else:
             chunks, emb = self.adapter.sample_chunks(obs, self.n, self.generator), None
-        if not torch.is_tensor(chunks) or chunks.ndim != 4 or chunks.shape[1] != self.n:
-            shape = tuple(chunks.shape) if hasattr(chunks, "shape") else type(chunks).__name__
-            raise DeasError(
-                f"{self.adapter.name} returned candidates of shape {shape}, expected (B, {self.n}, H, A)"
-            )
+        chunks = check_chunks(chunks, self.n, name)
         self._check_policy_shape(int(chunks.shape[3]), int(chunks.shape[2]))
         b = int(chunks.shape[0])
         candidates = chunks[:, :, : self.horizon].float()
-        if emb is None:
-            emb = self._embedding(obs, b) if self._embedding_mode != "none" else torch.zeros(b, 0)
-        elif emb.shape != (b, self.critic.config.embedding_dim):
+        bad = (~torch.isfinite(candidates)).flatten(2).any(dim=2).nonzero()
+        if len(bad):
             raise DeasError(
-                f"{self.adapter.name} embedding has shape {tuple(emb.shape)}, the critic expects "
-                f"({b}, {self.critic.config.embedding_dim})"
+                f"{name} returned a candidate holding NaN or inf (observation {int(bad[0, 0])}, candidate "
+                f"{int(bad[0, 1])}) in its first H = {self.horizon} steps"
             )
+        if emb is not None:
+            emb = self._rows(emb.float(), b, self.critic.config.embedding_dim, f"{name} embedding")
+        elif self._embedding_mode != "none":
+            emb = self._embedding(obs, b)
+        else:
+            emb = torch.zeros(b, 0)
         state = self._state(obs, b)
         if self.n > 1 and not self._warned_identical:
             spread = (candidates - candidates[:, :1]).abs().amax()
             if spread <= 1e-6 * max(1.0, float(candidates.abs().amax())):
                 self._warned_identical = True
                 warnings.warn(
-                    f"{self.adapter.name} returned identical candidates for all n = {self.n}: value guidance is a "
+                    f"{name} returned identical candidates for all n = {self.n}: value guidance is a "
                     "no-op (is the policy deterministic at inference?)",
                     RuntimeWarning,
                     stacklevel=2,
                 )
         scores = self.critic.score(emb, state, candidates).float()
+        if not torch.isfinite(scores).all():
+            raise DeasError(
+                "the critic scored finite inputs as NaN or inf: are its weights finite? "
+                "(reload it with Critic.from_pretrained, which checks them)"
+            )
         index = self._select(scores).to(candidates.device)
         chunk = candidates[torch.arange(b, device=candidates.device), index]
         return SampleResult(chunk=chunk, candidates=candidates, scores=scores, index=index)

@@ -6,6 +6,7 @@ import subprocess
 import sys
 import warnings
 
+import numpy as np
 import pytest
 import torch
 
@@ -244,19 +245,51 @@ def test_embedding_without_fingerprint_or_with_unused_encoder_is_refused():
 
 
 # ---- bad input -------------------------------------------------------------------------------------
-@pytest.mark.parametrize("n", [0, -1, 2.5, True, "10"])
+@pytest.mark.parametrize("n", [0, -1, 2.5, True, "10", np.float64(3.0), np.bool_(True), None])
 def test_bad_n(n):
     with pytest.raises(DeasError, match="n must be an integer >= 1"):
         ValueGuidedSampler(noisy_policy(), make_critic(), n=n)
 
 
-@pytest.mark.parametrize("temperature", [0.0, -1.0, float("inf")])
+def test_integer_like_n_execute_steps_and_seed_are_accepted():
+    critic, obs = make_critic(), obs_batch(2)
+    plain = ValueGuidedSampler(noisy_policy(), critic, n=3, execute_steps=2, generator=7)
+    numpy = ValueGuidedSampler(
+        noisy_policy(), critic, n=np.int64(3), execute_steps=np.int32(2), generator=np.int64(7)
+    )
+    assert (numpy.n, numpy.execute_steps) == (3, 2) and type(numpy.n) is int
+    torch.testing.assert_close(numpy.sample(obs).candidates, plain.sample(obs).candidates)
+    assert ValueGuidedSampler(noisy_policy(), critic, n=torch.tensor(4)).n == 4
+    with pytest.raises(DeasError, match=r"execute_steps must be an integer in \[1, 4\].*2.5"):
+        ValueGuidedSampler(noisy_policy(), critic, execute_steps=2.5)
+    with pytest.raises(
+        DeasError, match="generator must be a torch.Generator, an integer seed or None, got float 1.5"
+    ):
+        ValueGuidedSampler(noisy_policy(), critic, generator=1.5)
+    with pytest.raises(DeasError, match=r"seed 18446744073709551616 is outside torch's seed range"):
+        ValueGuidedSampler(noisy_policy(), critic, generator=2**64)
+
+
+@pytest.mark.parametrize("temperature", [0.0, -1.0, float("inf"), float("nan")])
 def test_bad_temperature_with_softmax(temperature):
     with pytest.raises(DeasError, match="temperature > 0"):
         ValueGuidedSampler(noisy_policy(), make_critic(), selection="softmax", temperature=temperature)
     ValueGuidedSampler(
         noisy_policy(), make_critic(), selection="greedy", temperature=temperature
     )  # unused: fine
+
+
+@pytest.mark.parametrize("temperature", ["hot", None, True, 1j, [0.5]])
+def test_temperature_that_is_not_a_real_number(temperature):
+    for selection in ("softmax", "greedy"):
+        with pytest.raises(
+            DeasError, match=r"temperature must be a real number \(> 0 for softmax selection\), got"
+        ):
+            ValueGuidedSampler(noisy_policy(), make_critic(), selection=selection, temperature=temperature)
+    sampler = ValueGuidedSampler(
+        noisy_policy(), make_critic(), selection="softmax", temperature=np.float32(0.5)
+    )
+    assert sampler.temperature == 0.5
 
 
 def test_bad_selection():
@@ -305,8 +338,68 @@ def test_identical_candidates_warn_once():
 
 def test_wrong_candidate_count_is_refused():
     sampler = ValueGuidedSampler(lambda obs, n: torch.randn(1, n + 1, H, A), make_critic(), n=3)
-    with pytest.raises(DeasError, match=r"expected \(None, 3, H, A\)"):
+    with pytest.raises(
+        DeasError, match=r"shape \(1, 4, 4, 3\), expected \(B, 3, H, A\) \(n = 3 candidates per observation\)"
+    ):
         sampler.sample(obs_batch(1))
+    sampler = ValueGuidedSampler(CountingAdapter(torch.randn(1, 2, H, A)), make_critic(), n=3)  # any adapter
+    with pytest.raises(
+        DeasError,
+        match=r"CountingAdapter returned candidates of shape \(1, 2, 4, 3\), expected \(B, 3, H, A\)",
+    ):
+        sampler.sample(obs_batch(1))
+
+
+def test_candidates_for_another_batch_size_are_refused():
+    sampler = ValueGuidedSampler(lambda obs, n: torch.randn(n, H, A), make_critic(), n=3)  # ignores the batch
+    with pytest.raises(
+        DeasError,
+        match=r"state 'observation.state' has shape \(2, 5\): 2 observation\(s\), but callable .* returned "
+        r"candidates for 1; the critic expects \(1, 5\)",
+    ):
+        sampler.sample(obs_batch(2))
+    with pytest.raises(
+        DeasError, match=r"state 'observation.state' has shape \(1, 4\), the critic expects \(1, 5\)"
+    ):
+        sampler.sample({"observation.state": torch.zeros(1, 4)})
+    with pytest.raises(
+        DeasError, match=r"observation 'observation.state' \(str\) is not an array of real numbers"
+    ):
+        sampler.sample({"observation.state": "0 0 0 0 0"})
+
+
+def test_non_finite_candidates_inputs_and_scores_are_refused():
+    def nan_policy(obs, n):
+        out = torch.randn(2, n, H, A)
+        out[1, 2, 3, 0] = float("nan")
+        return out
+
+    soft = {"selection": "softmax", "temperature": 0.5}
+    with pytest.raises(
+        DeasError, match=r"holding NaN or inf \(observation 1, candidate 2\) in its first H = 4 steps"
+    ):
+        ValueGuidedSampler(nan_policy, make_critic(), n=3, **soft).sample(obs_batch(2))
+    longer = lambda obs, n: torch.cat([torch.randn(n, H, A), torch.full((n, 2, A), float("nan"))], 1)  # noqa: E731
+    ValueGuidedSampler(longer, make_critic(), n=3, **soft).sample(
+        obs_batch(1)
+    )  # past H: never scored, never run
+    obs = obs_batch(2)
+    obs["observation.state"][1, 0] = float("inf")
+    with pytest.raises(
+        DeasError, match=r"state 'observation.state' holds NaN or inf \(observation 1 of the batch\)"
+    ):
+        ValueGuidedSampler(noisy_policy(), make_critic(), n=3, **soft).sample(obs)
+    fp = {"source": "column", "key": "observation.embedding", "dim": 2}
+    obs = dict(obs_batch(2), **{"observation.embedding": torch.tensor([[0.0, float("nan")], [0.0, 0.0]])})
+    with pytest.raises(
+        DeasError, match=r"embedding column 'observation.embedding' holds NaN or inf \(observation 0"
+    ):
+        ValueGuidedSampler(noisy_policy(), make_critic(embedding_dim=2, fingerprint=fp), n=3).sample(obs)
+    broken = make_critic()
+    with torch.no_grad():
+        broken.q.weights[-1].fill_(float("nan"))
+    with pytest.raises(DeasError, match="the critic scored finite inputs as NaN or inf"):
+        ValueGuidedSampler(noisy_policy(), broken, n=3, **soft).sample(obs_batch(2))
 
 
 def test_as_adapter_dispatch_and_errors():
@@ -316,6 +409,10 @@ def test_as_adapter_dispatch_and_errors():
         as_adapter(adapter, action_dim=3)
     with pytest.raises(DeasError, match="cannot wrap a builtins.int"):
         as_adapter(3)
+    with pytest.raises(
+        DeasError, match=r"selection must be one of \['greedy', 'softmax'\], got \['greedy'\]"
+    ):
+        ValueGuidedSampler(noisy_policy(), make_critic(), selection=["greedy"])
     with pytest.raises(DeasError, match="must be a deas_vla.Critic"):
         ValueGuidedSampler(noisy_policy(), object())
     with pytest.raises(DeasError, match="get_action is for GR00T-style policies"):
