@@ -35,15 +35,9 @@ from typing import Any
 
 import torch
 
-from deas_vla.adapters.base import (
-    PolicyAdapter,
-    masked_mean,
-    randn,
-    repeat_batch,
-    seeded_global_rng,
-    weights_digest,
-)
+from deas_vla.adapters.base import PolicyAdapter, randn, repeat_batch, seeded_global_rng, weights_digest
 from deas_vla.errors import DeasError, require
+from deas_vla.pooling import masked_mean
 
 ACTION = "action"
 OBS_STATE = "observation.state"
@@ -65,6 +59,7 @@ class LeRobotAdapter(PolicyAdapter):
     """Any LeRobot policy through batch repetition (``predict_action_chunk`` on ``B * N`` rows)."""
 
     needs_task = False
+    exact_image_size = False  # images are resized / cropped by the policy: only their channels are checked
 
     def __init__(
         self,
@@ -105,6 +100,52 @@ class LeRobotAdapter(PolicyAdapter):
         """Keys the policy reads after preprocessing."""
         return [k for k in self.policy.config.input_features if ".empty_camera_" not in k]
 
+    def _check_shapes(self, obs: Mapping[str, Any]) -> None:
+        """Refuse observation arrays that do not fit ``policy.config.input_features``, before the preprocessor.
+
+        A feature of shape ``S`` comes as ``S`` (one observation), ``(B, *S)`` or, for a policy with
+        ``n_obs_steps > 1``, ``(B, n_obs_steps, *S)`` (its history); all keys agree on ``B`` and on
+        carrying the history. Images ``(C, H, W)`` are checked on ``C`` only (channels first) unless
+        ``exact_image_size``.
+        """
+        cfg = self.policy.config
+        steps = int(getattr(cfg, "n_obs_steps", 1) or 1)
+        leads: dict[str, tuple[int, ...]] = {}
+        for key, feature in cfg.input_features.items():
+            value = obs.get(key)
+            if not hasattr(value, "shape"):
+                continue
+            shape, want = tuple(int(d) for d in value.shape), tuple(int(d) for d in feature.shape)
+            extra = len(shape) - len(want)
+            tail = shape[max(extra, 0) :]
+            image = key in cfg.image_features
+            channels_only = image and not self.exact_image_size
+            fits = tail[:1] == want[:1] if channels_only else tail == want
+            dims = f"{want[0]}, H, W" if channels_only else ", ".join(map(str, want))
+            form = f"(B, {dims})" + (f" or (B, {steps}, {dims})" if steps > 1 else "")
+            form += ", channels first" if image else ""
+            if not fits or not 0 <= extra <= (2 if steps > 1 else 1):
+                raise DeasError(
+                    f"observation {key!r} has shape {shape}, but {self.name} takes {form} "
+                    f"(policy.config.input_features[{key!r}].shape = {want})"
+                )
+            if extra == 2 and shape[1] != steps:
+                raise DeasError(
+                    f"observation {key!r} has shape {shape}: a history of {shape[1]} steps, but {self.name} "
+                    f"conditions on n_obs_steps = {steps}"
+                )
+            leads[key] = shape[:extra]
+        batched = {k: lead for k, lead in leads.items() if lead}
+        if len({lead[0] for lead in batched.values()}) > 1:
+            rows = ", ".join(f"{k!r} {lead[0]}" for k, lead in batched.items())
+            raise DeasError(f"observation keys disagree on the batch size (rows: {rows})")
+        if len({len(lead) for lead in batched.values()}) > 1:
+            with_history = sorted(k for k, lead in batched.items() if len(lead) == 2)
+            raise DeasError(
+                f"only some observation keys carry the n_obs_steps = {steps} history: {with_history} do, "
+                f"{sorted(set(batched) - set(with_history))} do not"
+            )
+
     def _preprocess(self, obs: Any) -> tuple[dict[str, Any], int]:
         if not isinstance(obs, Mapping):
             raise DeasError(f"{self.name}: observation is a {type(obs).__name__}, expected a dict of tensors")
@@ -112,6 +153,7 @@ class LeRobotAdapter(PolicyAdapter):
             raise DeasError(
                 f"{self.name} needs the instruction under {TASK!r}; observation keys: {sorted(obs)}"
             )
+        self._check_shapes(obs)
         batch = self.preprocessor(dict(obs))
         missing = [k for k in self._required_keys() if k not in batch]
         if missing:
@@ -174,6 +216,7 @@ class DiffusionAdapter(LeRobotAdapter):
         cfg = policy.config
         self.n_obs_steps = int(cfg.n_obs_steps)
         self.chunk_size = int(cfg.horizon) - self.n_obs_steps + 1
+        self.exact_image_size = cfg.crop_shape is None and cfg.resize_shape is None
         self._history: deque[dict[str, torch.Tensor]] = deque(maxlen=self.n_obs_steps)
         self._just_observed: Any = None
 
@@ -216,12 +259,8 @@ class DiffusionAdapter(LeRobotAdapter):
         return {k: torch.stack([f[k] for f in frames], dim=1) for k in frames[-1]}, b
 
     def _cond(self, obs: Any) -> tuple[torch.Tensor, int]:
+        """The ``(B, global_cond_dim)`` conditioning (``_stacked`` gives exactly ``n_obs_steps`` frames)."""
         stacked, b = self._stacked(obs)
-        if stacked[OBS_STATE].shape[1] != self.n_obs_steps:
-            raise DeasError(
-                f"{self.name} conditions on n_obs_steps = {self.n_obs_steps}, the observation has "
-                f"{stacked[OBS_STATE].shape[1]} steps"
-            )
         return self.policy.diffusion._prepare_global_conditioning(stacked), b
 
     def _sample(

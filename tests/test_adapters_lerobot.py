@@ -12,7 +12,6 @@ pytest.importorskip("diffusers")
 pytestmark = [pytest.mark.lerobot]
 
 import torch  # noqa: E402
-from tests.fixtures.tiny_models import lerobot_obs, make_act, make_diffusion, make_smolvla, write_tiny_smolvlm  # noqa: E402
 
 from deas_vla import Critic, CriticConfig, DeasError, ValueGuidedSampler  # noqa: E402
 from deas_vla.adapters import as_adapter  # noqa: E402
@@ -21,6 +20,15 @@ from deas_vla.adapters.lerobot import (  # noqa: E402
     DiffusionAdapter,
     FlowMatchingVLAAdapter,
     LeRobotAdapter,
+)
+from tests.fixtures.tiny_models import (  # noqa: E402
+    _features,
+    _finish,
+    lerobot_obs,
+    make_act,
+    make_diffusion,
+    make_smolvla,
+    write_tiny_smolvlm,
 )
 
 
@@ -261,3 +269,103 @@ def test_act_without_vae_is_deterministic_and_the_sampler_warns():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         sampler.sample(obs)
+
+
+# ---- observation shapes are checked against policy.config.input_features, before the preprocessor --
+def test_diffusion_wrong_state_sizes_name_the_key_and_both_shapes(diffusion):
+    policy, pre, post = diffusion
+    sampler = ValueGuidedSampler(policy, make_critic(2, 8, 3), n=2, preprocessor=pre, postprocessor=post)
+    with pytest.raises(
+        DeasError,
+        match=r"observation 'observation.state' has shape \(2, 4\), but LeRobot diffusion policy takes "
+        r"\(B, 3\) or \(B, 2, 3\) \(policy.config.input_features\['observation.state'\].shape = \(3,\)\)",
+    ):
+        sampler.sample(lerobot_obs(2, state_dim=4, env_dim=5))
+    with pytest.raises(DeasError, match=r"'observation.environment_state' has shape \(2, 4\).*\(B, 5\)"):
+        sampler.select_action(lerobot_obs(2, state_dim=3, env_dim=4))  # the history path checks too
+    sampler.reset()
+    assert sampler.sample(lerobot_obs(2, state_dim=3, env_dim=5)).chunk.shape == (2, 8, 2)
+
+
+def test_diffusion_batch_and_history_mismatches(diffusion):
+    policy, pre, post = diffusion
+    adapter = as_adapter(policy, preprocessor=pre, postprocessor=post)
+    obs = diff_obs()
+    obs["observation.environment_state"] = obs["observation.environment_state"][:1]
+    with pytest.raises(
+        DeasError, match=r"disagree on the batch size.*'observation.state' 2.*environment_state' 1"
+    ):
+        adapter.sample_chunks(obs, 2)
+    three = {k: torch.stack([v, v, v], dim=1) for k, v in diff_obs().items()}
+    with pytest.raises(DeasError, match=r"shape \(2, 3, 3\): a history of 3 steps.*n_obs_steps = 2"):
+        adapter.sample_chunks(three, 2)
+    mixed = dict(
+        diff_obs(), **{"observation.state": torch.stack([diff_obs()["observation.state"]] * 2, dim=1)}
+    )
+    with pytest.raises(
+        DeasError,
+        match=r"only some .* history: \['observation.state'\] do, \['observation.environment_state'\]",
+    ):
+        adapter.sample_chunks(mixed, 2)
+    unbatched = {k: v[0] for k, v in diff_obs().items()}  # one observation without a batch dim is fine
+    assert adapter.sample_chunks(unbatched, 2).shape == (1, 2, 15, 2)
+
+
+def test_act_wrong_state_size_and_channels_last_images():
+    policy, pre, post = make_act()
+    adapter = as_adapter(policy, preprocessor=pre, postprocessor=post)
+    with pytest.raises(
+        DeasError, match=r"'observation.state' has shape \(2, 4\), but LeRobot act policy takes \(B, 3\) \("
+    ):
+        adapter.sample_chunks(lerobot_obs(2, state_dim=4, image_size=32), 2)
+    hwc = lerobot_obs(2, state_dim=3, image_size=32)
+    hwc["observation.image"] = hwc["observation.image"].permute(0, 2, 3, 1)
+    with pytest.raises(
+        DeasError,
+        match=r"'observation.image' has shape \(2, 32, 32, 3\).*takes \(B, 3, H, W\), channels first",
+    ):
+        adapter.sample_chunks(hwc, 2)
+    # ACT's backbone takes any image size: only the channels are checked
+    assert adapter.sample_chunks(lerobot_obs(2, state_dim=3, image_size=48), 2).shape == (2, 2, 10, 2)
+
+
+def make_image_diffusion(crop_shape: tuple[int, int] | None):
+    """A tiny Diffusion policy on ``observation.state`` (3) + a 64x64 camera (ResNet-18, random weights)."""
+    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+
+    inputs = {"observation.state": (3,), "observation.image": (3, 64, 64)}
+    input_features, output_features = _features(inputs, 2)
+    cfg = DiffusionConfig(
+        input_features=input_features,
+        output_features=output_features,
+        n_obs_steps=2,
+        horizon=16,
+        n_action_steps=8,
+        down_dims=(16, 32),
+        diffusion_step_embed_dim=16,
+        kernel_size=3,
+        n_groups=4,
+        num_train_timesteps=20,
+        num_inference_steps=2,
+        crop_shape=crop_shape,
+        spatial_softmax_num_keypoints=4,
+        pretrained_backbone_weights=None,
+        device="cpu",
+    )
+    torch.manual_seed(0)
+    return _finish(DiffusionPolicy(cfg), inputs, 2)
+
+
+def test_diffusion_without_crop_or_resize_needs_the_exact_image_size():
+    policy, pre, post = make_image_diffusion(crop_shape=None)
+    adapter = as_adapter(policy, preprocessor=pre, postprocessor=post)
+    assert adapter.sample_chunks(lerobot_obs(2, state_dim=3, image_size=64), 2).shape == (2, 2, 15, 2)
+    with pytest.raises(
+        DeasError,
+        match=r"'observation.image' has shape \(2, 3, 72, 72\).*takes \(B, 3, 64, 64\) or \(B, 2, 3, 64, 64\)",
+    ):
+        adapter.sample_chunks(lerobot_obs(2, state_dim=3, image_size=72), 2)
+    cropped, pre, post = make_image_diffusion(crop_shape=(48, 48))  # a centre crop takes other sizes
+    adapter = as_adapter(cropped, preprocessor=pre, postprocessor=post)
+    assert adapter.sample_chunks(lerobot_obs(2, state_dim=3, image_size=72), 2).shape == (2, 2, 15, 2)
