@@ -100,8 +100,11 @@ class LeRobotAdapter(PolicyAdapter):
         """Keys the policy reads after preprocessing."""
         return [k for k in self.policy.config.input_features if ".empty_camera_" not in k]
 
-    def _check_shapes(self, obs: Mapping[str, Any]) -> None:
+    def _check_shapes(self, obs: Mapping[str, Any]) -> int | None:
         """Refuse observation arrays that do not fit ``policy.config.input_features``, before the preprocessor.
+
+        Returns the batch size ``B`` (1 for one observation without a batch dim; ``None`` when no
+        input feature is in ``obs``).
 
         A feature of shape ``S`` comes as ``S`` (one observation), ``(B, *S)`` or, for a policy with
         ``n_obs_steps > 1``, ``(B, n_obs_steps, *S)`` (its history); all keys agree on ``B`` and on
@@ -145,6 +148,21 @@ class LeRobotAdapter(PolicyAdapter):
                 f"only some observation keys carry the n_obs_steps = {steps} history: {with_history} do, "
                 f"{sorted(set(batched) - set(with_history))} do not"
             )
+        if batched:
+            return next(iter(batched.values()))[0]
+        return 1 if leads else None
+
+    def _check_task(self, task: Any, rows: int | None) -> None:
+        """The instruction: a string per observation (one string for one observation)."""
+        tasks = [task] if isinstance(task, str) else task
+        if not isinstance(tasks, (list, tuple)) or not all(isinstance(t, str) for t in tasks):
+            raise DeasError(
+                f"observation {TASK!r} must hold one instruction string per observation, got {task!r}"
+            )
+        if rows is not None and len(tasks) != rows:
+            raise DeasError(
+                f"observation {TASK!r} holds {len(tasks)} instruction(s) for a batch of {rows}: give one per observation"
+            )
 
     def _preprocess(self, obs: Any) -> tuple[dict[str, Any], int]:
         if not isinstance(obs, Mapping):
@@ -153,7 +171,9 @@ class LeRobotAdapter(PolicyAdapter):
             raise DeasError(
                 f"{self.name} needs the instruction under {TASK!r}; observation keys: {sorted(obs)}"
             )
-        self._check_shapes(obs)
+        rows = self._check_shapes(obs)
+        if self.needs_task:
+            self._check_task(obs[TASK], rows)
         batch = self.preprocessor(dict(obs))
         missing = [k for k in self._required_keys() if k not in batch]
         if missing:

@@ -144,6 +144,13 @@ def test_smolvla_bad_observations(smolvla, vla_obs):
         adapter.sample_chunks(no_state, 2)
     with pytest.raises(DeasError, match="needs its processors"):
         as_adapter(policy)
+    for task, count in ((["pick the red cube up"], 1), ("pick the red cube up", 1), (["a", "b", "c"], 3)):
+        with pytest.raises(DeasError, match=rf"'task' holds {count} instruction\(s\) for a batch of 2"):
+            adapter.sample_chunks(dict(vla_obs, task=task), 2)
+    with pytest.raises(DeasError, match=r"'task' must hold one instruction string per observation, got 3"):
+        adapter.sample_chunks(dict(vla_obs, task=3), 2)
+    one = {k: v[:1] for k, v in vla_obs.items()}
+    assert adapter.sample_chunks(dict(one, task="pick the red cube up"), 2).shape == (1, 2, 8, 3)
 
 
 def test_action_dim_and_horizon_checks_against_a_lerobot_policy(smolvla):
