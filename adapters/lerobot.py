@@ -11,9 +11,10 @@ environment's action space. Pass the pipelines from
 Per family (chosen by ``policy.name``):
 
 * ``diffusion``: the observation encoder runs once, then the U-Net samples ``N`` trajectories from
-  independent noise (the scheduler's per-step noise comes from the same generator). The chunk is
-  the full horizon from the current step (``horizon - n_obs_steps + 1`` actions), not only
-  ``n_action_steps``. The adapter keeps the ``n_obs_steps`` observation history itself.
+  independent noise (the scheduler's per-step noise comes from the same generator). The U-Net's
+  ``horizon`` steps start at the oldest of the ``n_obs_steps`` observations; the chunk is the
+  ``horizon - n_obs_steps + 1`` of them from the current step on, not only the ``n_action_steps``
+  LeRobot executes. The adapter keeps the ``n_obs_steps`` observation history itself.
 * ``act``: ACT is deterministic at inference (LeRobot feeds the latent's prior mean, zeros). For
   ``use_vae=True`` the adapter draws each candidate's latent from the prior ``N(0, I)`` instead, so
   the ``N`` candidates differ; with ``use_vae=False`` there is no latent to draw and all candidates
