@@ -65,6 +65,11 @@ class PolicyAdapter(ABC):
         """Where :meth:`embed` comes from (``{"source": "policy", "dim": D, ...}``), or ``None``."""
         return None
 
+    def bind_critic(self, config: Any) -> None:
+        """Adapt to the critic that will score the candidates (its :class:`CriticConfig`), e.g. the
+        order of action parts it was trained on; the default needs nothing from it."""
+        return None
+
     def state(self, obs: Any, key: str) -> torch.Tensor:
         """The robot state the critic reads: ``obs[key]`` as ``(B, P)`` (last step of a time axis).
 

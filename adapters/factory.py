@@ -14,7 +14,7 @@ from typing import Any
 
 from deas_vla.adapters.base import PolicyAdapter
 from deas_vla.adapters.callable import CallableAdapter
-from deas_vla.adapters.gr00t import make_gr00t_adapter
+from deas_vla.adapters.gr00t import is_gr00t_policy, make_gr00t_adapter
 from deas_vla.adapters.lerobot import make_lerobot_adapter
 from deas_vla.errors import DeasError
 
@@ -27,16 +27,6 @@ def _is_lerobot_policy(policy: Any) -> bool:
     return any(
         cls.__name__ == "PreTrainedPolicy" and cls.__module__.startswith("lerobot.")
         for cls in type(policy).__mro__
-    )
-
-
-def _is_gr00t_policy(policy: Any) -> bool:
-    """Isaac-GR00T's ``BasePolicy`` contract: ``get_action(obs)`` plus ``get_modality_config()`` or a GR00T class."""
-    if not callable(getattr(policy, "get_action", None)):
-        return False
-    names = {cls.__name__ for cls in type(policy).__mro__}
-    return callable(getattr(policy, "get_modality_config", None)) or bool(
-        names & {"Gr00tPolicy", "RobotInferenceClient", "BasePolicy"}
     )
 
 
@@ -58,7 +48,7 @@ def as_adapter(policy: Any, **kwargs: Any) -> PolicyAdapter:
         return policy
     if _is_lerobot_policy(policy):
         return make_lerobot_adapter(policy, **kwargs)
-    if _is_gr00t_policy(policy):
+    if is_gr00t_policy(policy):
         return make_gr00t_adapter(policy, **kwargs)
     if callable(policy):
         return CallableAdapter(policy, **kwargs)

@@ -94,8 +94,8 @@ def atomic_save_safetensors(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        _honour_umask(tmp)
         save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        _honour_umask(tmp)  # after the write: safetensors replaces the file it is given
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -130,6 +130,7 @@ class ValueGuidedSampler:
             raise DeasError(f"critic must be a deas_vla.Critic, got {type(critic).__name__}")
         self.critic = critic.eval()
         self.adapter: PolicyAdapter = as_adapter(policy, **adapter_kwargs)
+        self.adapter.bind_critic(critic.config)
         self.n, self.selection, self.temperature = count, selection, temperature
         self.horizon = critic.config.horizon
         self._check_policy_shape(self.adapter.action_dim, self.adapter.chunk_size)

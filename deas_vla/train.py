@@ -50,7 +50,8 @@ from deas_vla.errors import DeasError
 from deas_vla.objective import Learner
 from deas_vla.support import SUPPORT_TYPES, data_centric_support, return_factor, universal_support
 
-_F32_MAX = float(torch.finfo(torch.float32).max)
+# |values| the HL-Gauss support may reach: bin widths, sigma and erf arguments stay in float32 range
+_SUPPORT_LIMIT = 1e30
 
 
 @dataclass
@@ -128,11 +129,10 @@ class TrainConfig(DatasetOptions):
         if self.v_min is not None:
             if not self.v_min < self.v_max:
                 raise DeasError(f"--v-min must be < --v-max, got {self.v_min} and {self.v_max}")
-            if max(abs(self.v_min), abs(self.v_max)) >= _F32_MAX or not math.isfinite(
-                self.v_max - self.v_min
-            ):
+            if max(abs(self.v_min), abs(self.v_max)) > _SUPPORT_LIMIT:
                 raise DeasError(
-                    f"--v-min/--v-max must lie within float32 range, got {self.v_min} and {self.v_max}"
+                    f"--v-min/--v-max must lie within +-{_SUPPORT_LIMIT:g} (float32 HL-Gauss arithmetic), "
+                    f"got {self.v_min} and {self.v_max}"
                 )
         if require_dataset and not self.dataset:
             raise DeasError("--dataset is required")
@@ -257,10 +257,11 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
         factor = return_factor(cfg.horizon, cfg.gamma1, cfg.gamma2, unending)
         tail = torch.from_numpy(labels.reward.astype(np.float32)) * factor
         support = data_centric_support(train.monte_carlo_returns(tail).numpy())
-    if not all(math.isfinite(s) and abs(s) < _F32_MAX for s in support):
+    if not all(math.isfinite(s) and abs(s) <= _SUPPORT_LIMIT for s in support):
         raise DeasError(
             f"{rollouts.source}: rewards in [{float(labels.reward.min()):.4g}, {float(labels.reward.max()):.4g}] "
-            f"give a value support {support} beyond float32; rescale the rewards or set --v-min/--v-max"
+            f"give a value support [{support[0]:.4g}, {support[1]:.4g}] beyond +-{_SUPPORT_LIMIT:g}, too large for float32 "
+            "HL-Gauss targets; rescale the rewards or set --v-min/--v-max"
         )
     return PreparedData(
         train, val, val_eps, val_note, labels, rollouts.episode_starts, fingerprint, stats, support
@@ -371,6 +372,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         for p in sweep_temporaries(out, ckpt_root):
             log(f"deas-vla: removed {p}, left by an interrupted write")
     data = prepare_data(cfg, rollouts)
+    rollouts_from_disk = rollouts is None
     log(
         f"deas-vla: {len(data.train)} train chunks, {0 if data.val is None else len(data.val)} held-out; "
         f"reward: {data.labels.note}; support [{data.support[0]:.3f}, {data.support[1]:.3f}]"
@@ -405,7 +407,11 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
             "reward": data.labels.mode,
             "reward_note": data.labels.note,
             "dataset": str(cfg.dataset),
-            **({"action_parts": parts} if (parts := cfg.action_parts()) else {}),
+            **{
+                f"{group}_parts": parts
+                for group in ("action", "state")
+                if rollouts_from_disk and (parts := cfg.modality_parts(group))
+            },
         },
     )
     torch.manual_seed(cfg.seed)

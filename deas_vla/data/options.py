@@ -58,22 +58,24 @@ class DatasetOptions:
             extra_keys=(*self.extra_key, *extra),
         )
 
-    def action_parts(self) -> list[list[Any]] | None:
-        """``[[name, width], ...]``: the GR00T modality parts of the action column, in column order.
+    def modality_parts(self, group: str) -> list[list[Any]] | None:
+        """``[[name, width], ...]``: the GR00T modality parts of the ``"action"`` or ``"state"`` column, in column order.
 
-        Read from ``meta/modality.json`` when ``action_key`` is a single column that its ``action``
-        parts tile exactly (RoboCasa 1.0 / GR00T datasets); ``None`` otherwise. Recorded in the
-        critic so a policy that concatenates the parts in another order can be reordered.
+        Read from ``meta/modality.json`` when ``action_key`` / ``state_key`` is a single column that
+        the group's parts tile exactly (RoboCasa 1.0 / GR00T datasets); ``None`` otherwise. Recorded
+        in the critic so a policy that concatenates the parts in another order can be reordered.
         """
+        key = self.action_key if group == "action" else self.state_key
+        default = "action" if group == "action" else "observation.state"
         path = Path(self.dataset) / "meta" / "modality.json"
-        if not path.is_file() or "," in self.action_key:
+        if not key or not path.is_file() or "," in key:
             return None
         try:
-            parts = json.loads(path.read_text()).get("action", {})
+            parts = json.loads(path.read_text()).get(group, {})
             spans = sorted(
                 (int(v["start"]), int(v["end"]), name)
                 for name, v in parts.items()
-                if v.get("original_key", "action") == self.action_key
+                if v.get("original_key", default) == key
             )
         except (OSError, ValueError, TypeError, KeyError, AttributeError):
             return None  # the reader reports a damaged modality.json where it matters
