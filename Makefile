@@ -19,6 +19,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PY312) -m venv $(VENV)
 	$(VENV)/bin/pip install -q --upgrade pip
 	$(VENV)/bin/pip install -q -e '.[all]'
+	$(VENV)/bin/pip install -q -e ./lerobot_policy_deas
 	touch $@
 
 # The core alone on Python 3.11 and the CPU torch wheel, without lerobot/robosuite/transformers.
@@ -51,7 +52,8 @@ test-full: $(VENV)/.installed
 
 test-core: $(CORE_VENV)/.installed
 	$(CORE_VENV)/bin/python -c "import sys, deas_vla; heavy = {'lerobot', 'robosuite', 'transformers', 'mujoco'} & set(sys.modules); assert not heavy, heavy"
-	$(CORE_VENV)/bin/python -m pytest -q tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py $(PYTEST_ARGS)
+	$(CORE_VENV)/bin/python -m pytest -q tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py \
+		tests/test_objective.py tests/test_train_hardening.py tests/test_cli.py $(PYTEST_ARGS)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .

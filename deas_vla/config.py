@@ -174,9 +174,11 @@ def command_line(command: str, cfg: Any, always: tuple[str, ...] = ()) -> str:
     ones, and every field that differs from its default, in the CLI's own flag syntax."""
     import shlex
 
-    default_cfg = {f.name: (f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
-                   for f in dataclasses.fields(cfg)}
-    parts = ["deas-vla", command]
+    default_cfg = {
+        f.name: (f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default)
+        for f in dataclasses.fields(cfg)
+    }
+    parts = ["deas-vla", *command.split()]
     for f in dataclasses.fields(cfg):
         value = getattr(cfg, f.name)
         if f.name not in always and not f.metadata.get("required") and value == default_cfg[f.name]:
