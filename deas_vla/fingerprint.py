@@ -67,7 +67,7 @@ def check_fingerprint(expected: Mapping[str, Any], actual: Any, what: str, *, hi
 
 
 def file_digest(path: str | Path) -> str:
-    """BLAKE2b of a file's whole content, read in 1 MiB blocks, as 32 hex digits.
+    """SHA-256 of a file's whole content, read in 1 MiB blocks, as 32 hex digits (about 1 GB/s).
 
     Cached in this process by (resolved path, size, modification time), so a file is read once per
     process however many fingerprints include it. Raises DeasError when it cannot be read.
@@ -78,7 +78,7 @@ def file_digest(path: str | Path) -> str:
         key = (str(resolved), stat.st_size, stat.st_mtime_ns)
         if key in _FILE_DIGESTS:
             return _FILE_DIGESTS[key]
-        h = hashlib.blake2b(digest_size=16)
+        h = hashlib.sha256()
         with open(resolved, "rb", buffering=0) as fh:
             buf = bytearray(_BLOCK)
             view = memoryview(buf)
@@ -86,7 +86,7 @@ def file_digest(path: str | Path) -> str:
                 h.update(view[:n])
     except OSError as exc:
         raise DeasError(f"{path}: cannot read for hashing ({exc.strerror or exc})") from exc
-    _FILE_DIGESTS[key] = h.hexdigest()
+    _FILE_DIGESTS[key] = h.hexdigest()[:32]
     return _FILE_DIGESTS[key]
 
 

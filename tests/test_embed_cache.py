@@ -38,7 +38,11 @@ class Counting(Encoder):
 
     def __init__(self, inner: Encoder, interrupt_at: int | None = None) -> None:
         self.inner, self.calls, self.interrupt_at = inner, 0, interrupt_at
-        self.image_keys, self.state_keys = inner.image_keys, inner.state_keys
+        self.image_keys, self.state_keys, self.reads_task = (
+            inner.image_keys,
+            inner.state_keys,
+            inner.reads_task,
+        )
 
     @property
     def dim(self) -> int:
@@ -265,3 +269,199 @@ def test_state_encoder_on_hdf5(robomimic_hdf5, tmp_path) -> None:
     tampered = dataclasses.replace(reversed_rollouts, action=reversed_rollouts.action + 1.0)
     with pytest.raises(DeasError, match="different 'actions' values"):
         load_embedding_cache(tmp_path / "cache", tampered)
+
+
+# ---- values, observations, precision and meta.json that the cache must not accept (issue 10) ----
+class Poisoned(Encoder):
+    """``inner``'s features with NaN in row ``row`` of every batch that has such a row."""
+
+    def __init__(self, inner: Encoder, row: int) -> None:
+        self.inner, self.row = inner, row
+        self.image_keys, self.state_keys, self.reads_task = (
+            inner.image_keys,
+            inner.state_keys,
+            inner.reads_task,
+        )
+
+    @property
+    def dim(self) -> int:
+        return self.inner.dim
+
+    @property
+    def fingerprint(self) -> dict:
+        return self.inner.fingerprint
+
+    def encode(self, images, tasks, state=None):
+        out = self.inner.encode(images, tasks, state).clone()
+        if len(tasks) > self.row:
+            out[self.row, 0] = float("nan")
+        return out
+
+
+def _error(call, *args, **kwargs) -> str:
+    """The message of the one-line DeasError that ``call(*args, **kwargs)`` raises."""
+    with pytest.raises(DeasError) as info:
+        call(*args, **kwargs)
+    message = str(info.value)
+    assert "\n" not in message and type(info.value) is DeasError
+    return message
+
+
+def _poke_nan(path: Path, row: int) -> None:
+    """Set element ``[row, 1]`` of the safetensors file's (T, D) float32 tensor to NaN, in place."""
+    with open(path, "rb") as fh:
+        n = int.from_bytes(fh.read(8), "little")
+        header = json.loads(fh.read(n))
+    dim = header["embedding"]["shape"][1]
+    values = np.memmap(path, dtype="<f4", mode="r+", offset=8 + n, shape=tuple(header["embedding"]["shape"]))
+    values[row, 1] = np.nan
+    values.flush()
+    assert dim > 1
+
+
+@pytest.fixture
+def state_cache(video_dataset, tmp_path) -> tuple[Path, Path]:  # noqa: F811
+    """A copy of the video dataset and a complete state cache of it (3 episodes of 4, 5, 6 frames)."""
+    import shutil
+
+    root = shutil.copytree(video_dataset[0], tmp_path / "rollouts")
+    enc = encoder_from_spec("state:observation.environment_state", dataset=root)
+    return root, write_embedding_cache(root, enc, tmp_path / "cache", shard_frames=5, progress=False)
+
+
+def test_nan_in_a_cache_is_refused_on_load_naming_file_episode_and_frame(state_cache) -> None:
+    root, cache = state_cache
+    _poke_nan(cache / "embeddings.safetensors", 4 + 2)  # episode 1, frame 2
+    message = _error(load_embedding_cache, cache, load_rollouts(root))
+    assert f"{cache / 'embeddings.safetensors'}: key 'embedding' has nan at episode 1 frame 2" in message
+    assert "the cache is damaged" in message
+
+
+def test_an_encoder_returning_nan_writes_nothing_and_a_nan_shard_is_refused(video_dataset, tmp_path) -> None:  # noqa: F811
+    root, _ = video_dataset
+    state = encoder_from_spec("state:observation.environment_state", dataset=root)
+    out = tmp_path / "cache"
+    message = _error(write_embedding_cache, root, Poisoned(state, row=3), out, batch_size=4, progress=False)
+    assert "key 'embedding' has nan at episode 0 frame 3" in message and str(root) in message
+    assert list((out / "shards").iterdir()) == []  # no shard holds it
+    # A shard damaged on disk between runs is refused as it is read, naming the shard file.
+    out = tmp_path / "interrupted"
+    with pytest.raises(KeyboardInterrupt):
+        write_embedding_cache(root, Counting(state, interrupt_at=2), out, shard_frames=5, progress=False)
+    shard = out / "shards" / "shard-00000.safetensors"
+    _poke_nan(shard, 7)  # shard 0 holds episodes 0 and 1: row 7 is episode 1 frame 3
+    message = _error(write_embedding_cache, root, state, out, shard_frames=5, resume=True, progress=False)
+    assert f"{shard}: key 'embedding' has nan at episode 1 frame 3" in message
+
+
+def _set_parquet_column(path: Path, column: str, values: list) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(path)
+    field = table.schema.field(column)
+    table = table.set_column(table.schema.get_field_index(column), field, pa.array(values, field.type))
+    pq.write_table(table, path)
+
+
+def test_a_cache_of_other_state_values_or_instructions_is_refused(state_cache, tiny_vlm, tmp_path) -> None:  # noqa: F811
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    root, cache = state_cache
+    pristine = shutil.copytree(root, tmp_path / "pristine")
+    vlm = HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu")
+    write_embedding_cache(root, vlm, tmp_path / "vlm", progress=False)
+    data = root / "data" / "chunk-000" / "file-000.parquet"
+    env = pq.read_table(data).column("observation.environment_state").to_pylist()
+    env[7][2] += 1.0  # same episodes, frames and actions; one observation differs
+    _set_parquet_column(data, "observation.environment_state", env)
+    rollouts = load_rollouts(root)
+    message = _error(load_embedding_cache, cache, rollouts)
+    assert f"{cache}: the cache was computed from other observations than {root}" in message
+    assert "different values of the state keys ['observation.environment_state']" in message
+    load_embedding_cache(tmp_path / "vlm", rollouts)  # the VLM does not read that key
+    message = _error(
+        write_embedding_cache,
+        root,
+        encoder_from_spec("state:observation.environment_state", dataset=root),
+        cache,
+        resume=True,
+        progress=False,
+    )
+    assert "belongs to another dataset" in message and "values of the state keys" in message
+
+    tasks = pristine / "meta" / "tasks.parquet"
+    _set_parquet_column(tasks, "task", ["pick the blue cube", "open the drawer"])
+    message = _error(load_embedding_cache, tmp_path / "vlm", load_rollouts(pristine))
+    assert "different task instructions" in message
+    load_embedding_cache(cache, load_rollouts(pristine))  # a state encoder reads no instruction
+
+
+def test_swapped_or_reencoded_camera_videos_are_refused(video_dataset, tiny_vlm, tmp_path) -> None:  # noqa: F811
+    import shutil
+
+    import av
+
+    root = shutil.copytree(video_dataset[0], tmp_path / "rollouts")
+    vlm = HFEncoder(tiny_vlm, image_keys=[FRONT, WRIST], device="cpu")
+    cache = write_embedding_cache(root, vlm, tmp_path / "cache", progress=False)
+    front = root / "videos" / FRONT / "chunk-000" / "file-000.mp4"
+    wrist = root / "videos" / WRIST / "chunk-000" / "file-000.mp4"
+    saved_front, saved_wrist = front.read_bytes(), wrist.read_bytes()
+    front.write_bytes(saved_wrist)
+    wrist.write_bytes(saved_front)
+    message = _error(load_embedding_cache, cache, load_rollouts(root))
+    assert f"different frames of camera(s) ['{FRONT}', '{WRIST}']" in message
+
+    wrist.write_bytes(saved_wrist)  # wrist back in place; front re-encoded at another quality
+    front.write_bytes(saved_front)
+    load_embedding_cache(cache, load_rollouts(root))
+    with av.open(str(front)) as src:
+        pictures = [f.to_ndarray(format="rgb24") for f in src.decode(video=0)]
+        rate = src.streams.video[0].average_rate
+    with av.open(str(front), "w") as dst:
+        stream = dst.add_stream("mpeg4", rate=rate)
+        stream.width, stream.height, stream.pix_fmt = 32, 32, "yuv420p"
+        for picture in pictures:
+            dst.mux(stream.encode(av.VideoFrame.from_ndarray(picture, format="rgb24")))
+        dst.mux(stream.encode())
+    message = _error(load_embedding_cache, cache, load_rollouts(root))
+    assert f"different frames of camera(s) ['{FRONT}']" in message
+
+
+def test_resume_with_another_precision_is_refused(video_dataset, tiny_vlm, tmp_path) -> None:  # noqa: F811
+    root, _ = video_dataset
+    out = tmp_path / "cache"
+    with pytest.raises(KeyboardInterrupt):
+        write_embedding_cache(
+            root, Counting(HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu"), 2), out, shard_frames=5
+        )
+    half = HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu", dtype="bfloat16")
+    message = _error(write_embedding_cache, root, half, out, shard_frames=5, resume=True, progress=False)
+    assert "refusing to mix embeddings" in message and "dtype: 'float32' vs 'bfloat16'" in message
+    assert "pass --dtype float32 to continue it" in message
+
+
+@pytest.mark.parametrize(
+    ("edit", "expected"),
+    [
+        (lambda meta: [meta], "expected a JSON object, found list"),
+        (lambda meta: meta | {"dim": "32"}, "'dim' is \"32\", expected a count"),
+        (lambda meta: meta | {"dataset": meta["dataset"] | {"inputs": None}}, "'dataset.inputs' is null"),
+        (
+            lambda meta: meta | {"shards": [{"file": "../../victim", "episodes": [0, 3], "rows": [0, 15]}]},
+            "'shards[0].file' is \"../../victim\", expected 'shards/<name>'",
+        ),
+        (lambda meta: meta | {"version": 1}, "not a deas-vla embedding cache of version 2"),
+    ],
+)
+def test_malformed_meta_json_is_one_error_naming_file_and_field(state_cache, edit, expected) -> None:
+    root, cache = state_cache
+    path = cache / "meta.json"
+    path.write_text(json.dumps(edit(json.loads(path.read_text()))))
+    message = _error(load_embedding_cache, cache, load_rollouts(root))
+    assert message.startswith(f"{path}: ") and expected in message
+    state = encoder_from_spec("state:observation.environment_state", dataset=root)
+    assert expected in _error(write_embedding_cache, root, state, cache, resume=True, progress=False)

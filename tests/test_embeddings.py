@@ -440,9 +440,9 @@ def test_image_columns_decode_exactly(tmp_path: Path) -> None:
 
 def test_v21_per_episode_videos(tmp_path: Path) -> None:
     import av
-    from tests.fixtures.datasets import make_episodes, write_lerobot_v21
 
     from deas_vla.embeddings.video import LeRobotFrames
+    from tests.fixtures.datasets import make_episodes, write_lerobot_v21
 
     root = write_lerobot_v21(tmp_path / "v21", make_episodes(2, lengths=[3, 4]))
     info = json.loads((root / "meta/info.json").read_text())
@@ -493,11 +493,10 @@ def test_missing_unreadable_videos_and_unknown_cameras(video_dataset, tmp_path: 
 def test_policy_encoder_gives_the_features_of_the_control_loop(tmp_path: Path) -> None:
     """A Diffusion policy (n_obs_steps = 2): cached rows equal what its adapter embeds step by step."""
     pytest.importorskip("lerobot")
-    from tests.fixtures.tiny_models import make_diffusion
-
     from deas_vla.data.load import load_rollouts
     from deas_vla.embeddings.cache import load_embedding_cache, write_embedding_cache
     from deas_vla.embeddings.policy import PolicyEncoder
+    from tests.fixtures.tiny_models import make_diffusion
 
     policy, pre, post = make_diffusion(state_dim=4, env_dim=5, action_dim=3)
     episodes = episode_frames([3, 4], seed=6)
@@ -542,3 +541,98 @@ def write_state_dataset(root: Path, episodes: list[dict], fps: int = 10) -> Path
         ds.save_episode()
     ds.finalize()
     return root
+
+
+# ---- what the fingerprint covers and what is refused (issue 10) ----------------------------------
+def test_weights_hash_covers_the_middle_of_a_large_weight_file(tmp_path: Path) -> None:
+    """A fine-tune that changes one tensor in the middle of a 13 MB file changes the fingerprint."""
+    from safetensors.torch import load_file, save_file
+    from transformers import SiglipImageProcessor, SiglipVisionConfig, SiglipVisionModel
+
+    folder = tmp_path / "base"
+    torch.manual_seed(0)
+    config = SiglipVisionConfig(
+        hidden_size=256,
+        intermediate_size=1024,
+        num_hidden_layers=4,
+        num_attention_heads=4,
+        image_size=32,
+        patch_size=8,
+    )
+    SiglipVisionModel(config).save_pretrained(folder)
+    SiglipImageProcessor(size={"height": 32, "width": 32}).save_pretrained(folder)
+    weights = folder / "model.safetensors"
+    assert weights.stat().st_size > 8 << 20
+    tuned = shutil.copytree(folder, tmp_path / "tuned")
+    tensors = load_file(tuned / "model.safetensors")
+    name = "vision_model.encoder.layers.2.mlp.fc1.weight"
+    tensors[name] = tensors[name] + 0.01
+    save_file(tensors, tuned / "model.safetensors", metadata={"format": "pt"})
+    assert (tuned / "model.safetensors").stat().st_size == weights.stat().st_size
+    before, after = (HFEncoder(f, image_keys=[FRONT], device="cpu") for f in (folder, tuned))
+    assert "weights_hash" in (fingerprint_mismatch(before.fingerprint, after.fingerprint) or "")
+    images = _images(2)
+    assert not torch.allclose(before.encode(images, ["", ""]), after.encode(images, ["", ""]))
+
+
+def test_pickled_weights_are_never_loaded(tmp_path: Path) -> None:
+    from transformers import SiglipImageProcessor, SiglipVisionConfig, SiglipVisionModel
+
+    folder = tmp_path / "pickled"
+    config = SiglipVisionConfig(**_siglip_vision_config())
+    config.save_pretrained(folder)
+    SiglipImageProcessor(size={"height": 32, "width": 32}).save_pretrained(folder)
+    torch.save(SiglipVisionModel(config).state_dict(), folder / "pytorch_model.bin")
+    with pytest.raises(DeasError) as info:
+        HFEncoder(folder, image_keys=[FRONT], device="cpu")
+    message = str(info.value)
+    assert "\n" not in message and message.startswith(
+        f"{folder}: holds pytorch_model.bin but no .safetensors"
+    )
+    assert "loads safetensors only" in message and f"save_pretrained('{folder}')" in message
+
+
+def test_precision_is_part_of_the_fingerprint_and_is_rebuilt(tiny_vlm: Path) -> None:
+    full = HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu")
+    half = HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu", dtype="bfloat16")
+    assert (full.fingerprint["dtype"], half.fingerprint["dtype"]) == ("float32", "bfloat16")
+    assert "dtype: 'float32' vs 'bfloat16'" in fingerprint_mismatch(full.fingerprint, half.fingerprint)
+    rebuilt = encoder_from_fingerprint(
+        half.fingerprint, device="cpu"
+    )  # the recorded precision, not the machine's
+    assert rebuilt.torch_dtype == torch.bfloat16 and rebuilt.fingerprint == half.fingerprint
+    old = {k: v for k, v in full.fingerprint.items() if k != "dtype"}
+    with pytest.raises(DeasError, match="fingerprint has no 'dtype'"):
+        encoder_from_fingerprint(old, device="cpu")
+
+
+def test_an_observation_without_task_is_refused_by_an_encoder_that_reads_it(tiny_vlm: Path, tmp_path) -> None:
+    images = {FRONT: _images(1)[FRONT].float() / 255.0}
+    vlm = HFEncoder(tiny_vlm, image_keys=[FRONT], device="cpu")
+    assert vlm.reads_task
+    with pytest.raises(DeasError, match=r"observation lacks \['task'\] needed by the hf encoder.*pass ''"):
+        vlm.encode_observation(images)
+    torch.testing.assert_close(
+        vlm.encode_observation(images | {"task": ""}), vlm.encode({FRONT: _images(1)[FRONT]}, [""])
+    )
+    vision = HFEncoder(write_tiny_siglip_vision(tmp_path / "vision"), image_keys=[FRONT], device="cpu")
+    assert not vision.reads_task and vision.encode_observation(images).shape == (1, 32)  # no text tower
+    state = StateEncoder(["observation.state"], [4])
+    assert not state.reads_task and state.encode_observation({"observation.state": torch.ones(4)}).shape == (
+        1,
+        4,
+    )
+
+
+def test_frames_of_a_folder_with_a_bad_fps_or_video_path(video_dataset, tmp_path: Path) -> None:
+    from deas_vla.embeddings.video import LeRobotFrames
+
+    root = shutil.copytree(video_dataset[0], tmp_path / "broken")
+    info_path = root / "meta" / "info.json"
+    info = json.loads(info_path.read_text())
+    info_path.write_text(json.dumps(info | {"fps": "ten"}))
+    with pytest.raises(DeasError, match=r"info.json: 'fps' is 'ten', expected a positive number"):
+        LeRobotFrames(root)
+    info_path.write_text(json.dumps(info | {"video_path": "videos/{camera}/{chunk_index}.mp4"}))
+    with pytest.raises(DeasError, match=r"bad video_path template 'videos/\{camera\}/\{chunk_index\}.mp4'"):
+        LeRobotFrames(root).episode_frames(0, FRONT)

@@ -21,9 +21,6 @@ import torch
 
 from deas_vla.errors import DeasError
 
-# Importable from here until deas_vla.sampler imports deas_vla.fingerprint / .factory itself.
-from deas_vla.fingerprint import fingerprint_mismatch  # noqa: F401, E402
-
 
 class Encoder(abc.ABC):
     """Frozen feature extractor for the critic's embedding input.
@@ -35,11 +32,14 @@ class Encoder(abc.ABC):
         history: frames of context per row; above 1 :meth:`encode` gets ``(B, T, ...)`` arrays
             holding each row's last ``T`` frames of its episode (the policy encoder of a policy with
             ``n_obs_steps > 1``).
+        reads_task: whether the features depend on the task instruction; then an observation
+            must carry ``"task"`` and a cache's dataset fingerprint covers the dataset's tasks.
     """
 
     image_keys: tuple[str, ...] = ()
     state_keys: tuple[str, ...] = ()
     history: int = 1
+    reads_task: bool = True
 
     @property
     @abc.abstractmethod
@@ -72,14 +72,24 @@ class Encoder(abc.ABC):
 
         ``obs[key]`` for each image key is ``(B, C, H, W)`` or ``(C, H, W)``, float in ``[0, 1]``
         (LeRobot's convention) or uint8; channels-last ``(B, H, W, C)`` is accepted too.
-        ``obs["task"]`` is a string or ``B`` strings (missing: empty instruction). State keys are
+        ``obs["task"]`` is a string or ``B`` strings; an encoder that :attr:`reads_task` refuses
+        an observation without it (an empty instruction gives other features than the one the
+        critic was trained on; pass ``""`` explicitly if the dataset had none). State keys are
         ``(B, ...)`` or unbatched ``(...)`` arrays. Returns ``(B, D)`` float32.
         """
         missing = [k for k in (*self.image_keys, *self.state_keys) if k not in obs]
+        if self.reads_task and obs.get("task") is None:
+            missing.append("task")
         if missing:
             raise DeasError(
                 f"observation lacks {missing} needed by the {self.fingerprint['source']} encoder "
                 f"(observation keys: {sorted(obs)})"
+                + (
+                    "; 'task' is the instruction the features were computed with (pass '' if the "
+                    "dataset had none)"
+                    if "task" in missing
+                    else ""
+                )
             )
         images = {k: as_uint8_images(obs[k], k) for k in self.image_keys}
         parts = [torch.as_tensor(obs[k], dtype=torch.float32) for k in self.state_keys]
@@ -90,7 +100,8 @@ class Encoder(abc.ABC):
         else:
             raise DeasError("encoder reads neither images nor state: nothing to embed")
         state = torch.cat([p.reshape(batch, -1) for p in parts], dim=1) if parts else None
-        return self.encode(images, task_list(obs.get("task"), batch), state)
+        tasks = task_list(obs["task"], batch) if self.reads_task else [""] * batch
+        return self.encode(images, tasks, state)
 
     def __repr__(self) -> str:
         fp = self.fingerprint
@@ -114,9 +125,7 @@ def as_uint8_images(value: Any, key: str) -> torch.Tensor:
 
 
 def task_list(task: Any, batch: int) -> list[str]:
-    """``batch`` task strings from ``None``, one string, or a sequence of ``batch`` strings."""
-    if task is None:
-        return [""] * batch
+    """``batch`` task strings from one string or a sequence of ``batch`` strings."""
     if isinstance(task, str):
         return [task] * batch
     tasks = [str(t) for t in task]
@@ -128,8 +137,8 @@ def task_list(task: Any, batch: int) -> list[str]:
 
 
 def __getattr__(name: str) -> Any:
-    # deas_vla.sampler still imports the factory from here; imported lazily, since the factory
-    # imports the encoders, which import this module.
+    # `deas-vla embed` (cache.run) still imports the factory from here; imported lazily, since the
+    # factory imports the encoders, which import this module. Import deas_vla.embeddings.factory.
     if name in ("encoder_from_spec", "encoder_from_fingerprint"):
         from deas_vla.embeddings import factory
 

@@ -11,9 +11,12 @@ Rows follow the dataset order of :func:`deas_vla.data.load.load_rollouts`. Shard
 temporary file and renamed, so an interrupted run leaves only whole shards; ``--resume`` computes
 only the missing ones (batches never cross shards, so a resumed cache equals one written in one
 go). When every shard exists they are joined into ``embeddings.safetensors`` (streamed, also
-atomic) and removed. A cache is bound to one encoder fingerprint and one dataset fingerprint (frame
-count, the (episode, frame) index, a hash of the actions): writing with another encoder into it,
-or reading it for another dataset, is refused.
+atomic) and removed. A cache is bound to one encoder fingerprint (which includes the model's
+precision) and one dataset fingerprint: frame count, the (episode, frame) index, a hash of the
+actions, and hashes of every input the encoder read (its state keys' values, the task
+instructions when it reads them, and each camera's video files, whole, or image cells). Writing
+with another encoder into it, or reading it for another dataset or for changed observations, is
+refused. No NaN/inf is ever written, and the values are checked again, shard by shard, on load.
 
 :func:`load_embedding_cache` memory-maps ``embeddings.safetensors`` (copy-on-write), so a critic
 run reads the features without loading them all and calls no encoder.
@@ -23,9 +26,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import numpy as np
@@ -34,17 +37,43 @@ import torch
 from deas_vla.checkpoint import atomic_write_json
 from deas_vla.config import Command, option
 from deas_vla.data.episodes import Rollouts
+from deas_vla.data.keys import check_finite
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError
-from deas_vla.fingerprint import array_digest, fingerprint_mismatch
+from deas_vla.fingerprint import array_digest, check_fingerprint, text_digest
 
 CACHE_FORMAT = "deas-vla-embedding-cache"
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 META_FILE = "meta.json"
 INDEX_FILE = "index.safetensors"
 EMBEDDINGS_FILE = "embeddings.safetensors"
 SHARD_DIR = "shards"
 TENSOR_NAME = "embedding"
+
+# meta.json fields and their JSON types; every one is checked before it is used.
+_META_FIELDS = {
+    "complete": bool,
+    "encoder": dict,
+    "dataset": dict,
+    "dim": int,
+    "num_frames": int,
+    "shards": list,
+}
+_DATASET_FIELDS = {
+    "source": str,
+    "format": str,
+    "num_episodes": int,
+    "num_frames": int,
+    "index_hash": str,
+    "action_key": str,
+    "action_hash": str,
+    "inputs": dict,
+}
+_INPUT_NAMES = {
+    "state_hash": "values of the state keys {state_keys}",
+    "task_hash": "task instructions",
+    "image_hashes": "camera frames (video files or image cells)",
+}
 
 
 # ---- fingerprints ---------------------------------------------------------------------------------
@@ -58,8 +87,11 @@ def row_index(rollouts: Rollouts) -> tuple[np.ndarray, np.ndarray]:
     return episodes, frames
 
 
-def dataset_fingerprint(rollouts: Rollouts) -> dict[str, Any]:
-    """What identifies the dataset a cache belongs to (``source`` is informational)."""
+def dataset_fingerprint(rollouts: Rollouts, inputs: dict[str, Any]) -> dict[str, Any]:
+    """What identifies the dataset a cache belongs to (``source`` is informational).
+
+    ``inputs`` is :func:`inputs_fingerprint` of what the encoder reads.
+    """
     episodes, frames = row_index(rollouts)
     return {
         "source": str(rollouts.source),
@@ -69,7 +101,28 @@ def dataset_fingerprint(rollouts: Rollouts) -> dict[str, Any]:
         "index_hash": array_digest(episodes, frames),
         "action_key": rollouts.keys.get("action", "action"),
         "action_hash": array_digest(rollouts.action.astype(np.float32)),
+        "inputs": inputs,
     }
+
+
+def inputs_fingerprint(source: _Source, state_keys: Sequence[str], reads_task: bool) -> dict[str, Any]:
+    """Hashes of everything an encoder reads from the dataset, in (episode, frame) order.
+
+    ``state_hash``: the ``(T, P)`` values of ``state_keys``; ``task_hash`` (when ``reads_task``):
+    every row's instruction; ``image_hashes``: per camera, the frames' video files (whole content,
+    relative paths, offsets, row timestamps) or image cells. Row order does not matter.
+    """
+    r = source.rollouts
+    episodes, frames = row_index(r)
+    order = np.lexsort((frames, episodes))
+    out: dict[str, Any] = {"state_keys": list(state_keys), "image_keys": list(source.image_keys)}
+    if state_keys:
+        out["state_hash"] = array_digest(r.state[order])
+    if reads_task:
+        out["task_hash"] = text_digest(source.tasks[order])
+    if source.frames is not None:
+        out["image_hashes"] = {k: source.frames.camera_digest(k) for k in source.image_keys}
+    return out
 
 
 # ---- safetensors helpers ------------------------------------------------------------------------
@@ -86,15 +139,19 @@ def _write_streamed(
     raw += b" " * (-len(raw) % 8)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     written = 0
-    with open(tmp, "wb") as fh:
-        fh.write(len(raw).to_bytes(8, "little"))
-        fh.write(raw)
-        for chunk in chunks:
-            data = np.ascontiguousarray(chunk, dtype="<f4")
-            fh.write(data.tobytes())
-            written += data.nbytes
-        fh.flush()
-        os.fsync(fh.fileno())
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(len(raw).to_bytes(8, "little"))
+            fh.write(raw)
+            for chunk in chunks:
+                data = np.ascontiguousarray(chunk, dtype="<f4")
+                fh.write(data.tobytes())
+                written += data.nbytes
+            fh.flush()
+            os.fsync(fh.fileno())
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     if written != nbytes:
         tmp.unlink()
         raise DeasError(f"{path}: wrote {written} bytes of embeddings, expected {nbytes}")
@@ -108,20 +165,20 @@ def _memmap(path: Path) -> np.ndarray:
             n = int.from_bytes(fh.read(8), "little")
             header = json.loads(fh.read(n))
         entry = header[TENSOR_NAME]
-    except (OSError, ValueError, KeyError) as exc:
-        raise DeasError(f"{path}: not a readable embedding file ({exc})") from exc
-    if entry["dtype"] != "F32" or len(entry["shape"]) != 2:
-        raise DeasError(
-            f"{path}: expected a 2-d F32 '{TENSOR_NAME}', found {entry['dtype']} {entry['shape']}"
-        )
-    start, end = entry["data_offsets"]
-    shape = tuple(int(s) for s in entry["shape"])
+        dtype, shape, (start, end) = entry["dtype"], entry["shape"], entry["data_offsets"]
+        shape = tuple(int(s) for s in shape)
+        start, end = int(start), int(end)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise DeasError(f"{path}: not a readable embedding file ({type(exc).__name__}: {exc})") from exc
+    if dtype != "F32" or len(shape) != 2:
+        raise DeasError(f"{path}: expected a 2-d F32 '{TENSOR_NAME}', found {dtype} {list(shape)}")
     if end - start != shape[0] * shape[1] * 4 or path.stat().st_size < 8 + n + end:
         raise DeasError(f"{path}: truncated ({path.stat().st_size} bytes for a {shape} tensor)")
     return np.memmap(path, dtype="<f4", mode="c", offset=8 + n + start, shape=shape)
 
 
 def _read_meta(cache_dir: Path) -> dict:
+    """``meta.json`` of a cache, every field checked; DeasError naming the file and field."""
     path = cache_dir / META_FILE
     if not path.is_file():
         raise DeasError(
@@ -131,12 +188,59 @@ def _read_meta(cache_dir: Path) -> dict:
         meta = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise DeasError(f"{path}: cannot read ({exc})") from exc
+    if not isinstance(meta, dict):
+        raise DeasError(f"{path}: expected a JSON object, found {type(meta).__name__}")
     if meta.get("format") != CACHE_FORMAT or meta.get("version") != CACHE_VERSION:
         raise DeasError(
             f"{path}: not a deas-vla embedding cache of version {CACHE_VERSION} "
-            f"(format {meta.get('format')!r}, version {meta.get('version')!r})"
+            f"(format {meta.get('format')!r}, version {meta.get('version')!r}); "
+            "build it again with `deas-vla embed`"
         )
+    _check_fields(meta, _META_FIELDS, path, "")
+    _check_fields(meta["dataset"], _DATASET_FIELDS, path, "dataset.")
+    inputs = meta["dataset"]["inputs"]
+    for key in ("state_keys", "image_keys"):
+        if not isinstance(inputs.get(key), list) or not all(isinstance(k, str) for k in inputs[key]):
+            raise DeasError(
+                f"{path}: 'dataset.inputs.{key}' is {_show(inputs.get(key))}, expected a list of keys"
+            )
+    for i, shard in enumerate(meta["shards"]):
+        where = f"shards[{i}]"
+        if not isinstance(shard, dict):
+            raise DeasError(f"{path}: '{where}' is {_show(shard)}, expected an object")
+        file = shard.get("file")
+        parts = PurePosixPath(file).parts if isinstance(file, str) else ()
+        if len(parts) != 2 or parts[0] != SHARD_DIR or parts[1] in ("..", "."):
+            raise DeasError(f"{path}: '{where}.file' is {_show(file)}, expected '{SHARD_DIR}/<name>'")
+        for key in ("episodes", "rows"):
+            pair = shard.get(key)
+            if not (
+                isinstance(pair, list)
+                and len(pair) == 2
+                and all(isinstance(v, int) and not isinstance(v, bool) for v in pair)
+                and 0 <= pair[0] <= pair[1]
+            ):
+                raise DeasError(f"{path}: '{where}.{key}' is {_show(pair)}, expected [first, end]")
     return meta
+
+
+def _check_fields(record: dict, fields: dict[str, type], path: Path, prefix: str) -> None:
+    for key, kind in fields.items():
+        value = record.get(key)
+        if not isinstance(value, kind) or (kind is int and (isinstance(value, bool) or value < 0)):
+            expected = {
+                bool: "true or false",
+                dict: "an object",
+                list: "a list",
+                int: "a count",
+                str: "a string",
+            }
+            raise DeasError(f"{path}: '{prefix}{key}' is {_show(value)}, expected {expected[kind]}")
+
+
+def _show(value: Any) -> str:
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _dataset_mismatch(expected: dict, actual: dict) -> str | None:
@@ -144,7 +248,27 @@ def _dataset_mismatch(expected: dict, actual: dict) -> str | None:
     diffs = [
         f"{k}: {expected.get(k)!r} vs {actual.get(k)!r}" for k in keys if expected.get(k) != actual.get(k)
     ]
-    return "; ".join(diffs) if diffs else None
+    inputs = _inputs_mismatch(expected["inputs"], actual["inputs"])
+    return "; ".join(diffs + ([inputs] if inputs else [])) or None
+
+
+def _inputs_mismatch(expected: dict, actual: dict) -> str | None:
+    """Which encoder inputs differ between two :func:`inputs_fingerprint` records, in words."""
+    if expected.get("state_keys") != actual.get("state_keys") or expected.get("image_keys") != actual.get(
+        "image_keys"
+    ):
+        return (
+            f"encoder inputs: state keys {expected.get('state_keys')} and cameras {expected.get('image_keys')} "
+            f"vs {actual.get('state_keys')} and {actual.get('image_keys')}"
+        )
+    diffs = []
+    for key, words in _INPUT_NAMES.items():
+        if expected.get(key) != actual.get(key):
+            if key == "image_hashes" and isinstance(expected.get(key), dict):
+                cams = [k for k in expected[key] if expected[key].get(k) != (actual.get(key) or {}).get(k)]
+                words = f"frames of camera(s) {cams} (video files or image cells)"
+            diffs.append(words.format(state_keys=expected.get("state_keys")))
+    return f"different {', '.join(diffs)}" if diffs else None
 
 
 # ---- writing --------------------------------------------------------------------------------------
@@ -171,45 +295,61 @@ def _shard_is_valid(path: Path, rows: int, dim: int) -> bool:
 
 
 class _Source:
-    """Per-episode inputs of an encoder: camera frames, tasks and state, in ``rollouts`` order."""
+    """Per-episode inputs of an encoder: camera frames, tasks and state, in ``rollouts`` order.
 
-    def __init__(self, dataset: Path, rollouts: Rollouts, encoder: Encoder) -> None:
+    Args:
+        dataset: the dataset folder or file (camera frames are read from it).
+        rollouts: its rows, with ``state`` holding the encoder's state keys (``P = 0``: none).
+        image_keys: cameras to read.
+        history: frames of context per row (see :attr:`Encoder.history`).
+
+    Attributes:
+        tasks: ``(T,)`` every row's instruction (the data's ``task_index`` when there are cameras,
+            else its episode's task).
+    """
+
+    def __init__(
+        self, dataset: Path, rollouts: Rollouts, image_keys: Sequence[str], history: int = 1
+    ) -> None:
         self.rollouts = rollouts
-        self.encoder = encoder
+        self.image_keys = tuple(image_keys)
+        self.history = int(history)
         self.frames = None
-        self.frame_episode: dict[int, int] = {}
-        if encoder.image_keys:
+        self.frame_episodes: list[int] = []
+        self.tasks = np.repeat(np.asarray(rollouts.tasks, dtype=object), rollouts.episode_lengths)
+        if self.image_keys:
             from deas_vla.embeddings.video import LeRobotFrames
 
-            self.frames = LeRobotFrames(dataset)
-            self.frames.check_keys(list(encoder.image_keys))
-            self.frame_episode = {int(ep): i for i, ep in enumerate(self.frames.episode_ids)}
-        self.frame_index = row_index(rollouts)[1]
+            self.frames = f = LeRobotFrames(dataset)
+            f.check_keys(list(self.image_keys))
+            position = {int(ep): i for i, ep in enumerate(f.episode_ids)}
+            frame_index = row_index(rollouts)[1]
+            for e, ep_id in enumerate(rollouts.episode_index.tolist()):
+                fe = position.get(int(ep_id))
+                start, n = int(rollouts.episode_starts[e]), int(rollouts.episode_lengths[e])
+                if fe is None or not np.array_equal(
+                    f.rows.frame_index[f.episode_starts[fe] : f.episode_starts[fe] + f.episode_lengths[fe]],
+                    frame_index[start : start + n],
+                ):
+                    raise DeasError(
+                        f"{f.root}: the frames of episode {ep_id} in data/ disagree with the dataset index"
+                    )
+                self.frame_episodes.append(fe)
+                self.tasks[start : start + n] = f.rows.task[int(f.episode_starts[fe]) :][:n]
 
     def episode(self, e: int) -> tuple[dict[str, np.ndarray], list[str], np.ndarray | None]:
         r = self.rollouts
         rows = slice(int(r.episode_starts[e]), int(r.episode_starts[e] + r.episode_lengths[e]))
-        state = r.state[rows] if self.encoder.state_keys else None
-        tasks = [r.tasks[e] if e < len(r.tasks) else ""] * int(r.episode_lengths[e])
+        state = r.state[rows] if r.state_dim else None
+        tasks = [str(t) for t in self.tasks[rows]]
         images: dict[str, np.ndarray] = {}
         if self.frames is not None:
-            ep_id = int(r.episode_index[e])
-            fe = self.frame_episode.get(ep_id)
-            f = self.frames
-            if fe is None or not np.array_equal(
-                f.rows.frame_index[f.episode_starts[fe] : f.episode_starts[fe] + f.episode_lengths[fe]],
-                self.frame_index[rows],
-            ):
-                raise DeasError(
-                    f"{f.root}: the frames of episode {ep_id} in data/ disagree with the dataset index"
-                )
-            start = int(f.episode_starts[fe])
-            tasks = [str(t) for t in f.rows.task[start : start + int(f.episode_lengths[fe])]]
-            images = {k: f.episode_frames(fe, k) for k in self.encoder.image_keys}
-        steps = int(getattr(self.encoder, "history", 1))
-        if steps > 1:  # row t gets frames t-steps+1 .. t of its episode, the first repeated at the start
+            images = {k: self.frames.episode_frames(self.frame_episodes[e], k) for k in self.image_keys}
+        if (
+            self.history > 1
+        ):  # row t gets frames t-history+1 .. t of its episode, the first repeated at the start
             n = int(r.episode_lengths[e])
-            idx = np.maximum(np.arange(n)[:, None] + np.arange(1 - steps, 1)[None, :], 0)
+            idx = np.maximum(np.arange(n)[:, None] + np.arange(1 - self.history, 1)[None, :], 0)
             images = {k: v[idx] for k, v in images.items()}
             state = None if state is None else state[idx]
         return images, tasks, state
@@ -276,8 +416,9 @@ def write_embedding_cache(
 
     ``resume=True`` continues an unfinished cache of the same encoder and dataset, computing only
     the shards that are missing. A complete cache of the same encoder and dataset is left as is.
-    Returns ``output``. Raises DeasError for a cache of another encoder or dataset, a folder that
-    is not a cache, camera or state keys the dataset lacks, and unreadable videos.
+    Returns ``output``. Raises DeasError for a cache of another encoder or dataset (or of other
+    observations), a folder that is not a cache, camera or state keys the dataset lacks,
+    unreadable videos, and an encoder that returns NaN/inf (nothing of it is written).
     """
     from safetensors.numpy import save_file
     from tqdm.auto import tqdm
@@ -294,8 +435,10 @@ def write_embedding_cache(
         success_key=None,
         done_key=None,
     )
-    source = _Source(dataset, rollouts, encoder)  # checks camera keys before anything is written
-    enc_fp, ds_fp = encoder.fingerprint, dataset_fingerprint(rollouts)
+    # checks camera keys and hashes the inputs before anything is written
+    source = _Source(dataset, rollouts, encoder.image_keys, encoder.history)
+    enc_fp = encoder.fingerprint
+    ds_fp = dataset_fingerprint(rollouts, inputs_fingerprint(source, encoder.state_keys, encoder.reads_task))
     meta = _open_for_writing(out, enc_fp, ds_fp, resume)
     if meta is None:
         episodes, frames = row_index(rollouts)
@@ -317,24 +460,36 @@ def write_embedding_cache(
     elif meta["complete"]:
         print(f"{out}: embedding cache already complete ({meta['num_frames']} frames x {meta['dim']})")
         return out
+    (out / SHARD_DIR).mkdir(exist_ok=True)
     for stale in (out / SHARD_DIR).glob(".*.tmp-*"):
         stale.unlink()
 
     dim = int(meta["dim"])
+    row_episode, row_frame = row_index(rollouts)
     todo = [
         s for s in meta["shards"] if not _shard_is_valid(out / s["file"], s["rows"][1] - s["rows"][0], dim)
     ]
     done_rows = meta["num_frames"] - sum(s["rows"][1] - s["rows"][0] for s in todo)
     bar = tqdm(total=meta["num_frames"], initial=done_rows, unit="frame", desc="embed", disable=not progress)
     for shard in todo:
-        parts = []
+        parts, row = [], shard["rows"][0]
         for images, tasks, state in source.batches(*shard["episodes"], batch_size):
             emb = encoder.encode(images, tasks, state)
             if emb.ndim != 2 or emb.shape != (len(tasks), dim):
                 raise DeasError(
                     f"encoder returned {tuple(emb.shape)} for {len(tasks)} frames, expected (B, {dim})"
                 )
-            parts.append(emb.detach().to("cpu", torch.float32).numpy())
+            values = emb.detach().to("cpu", torch.float32).numpy()
+            rows = slice(row, row + len(tasks))
+            check_finite(
+                values,
+                TENSOR_NAME,
+                f"encoder {_short(enc_fp)} on {dataset}",
+                row_episode[rows],
+                row_frame[rows],
+            )
+            parts.append(values)
+            row += len(tasks)
             bar.update(len(tasks))
         path = out / shard["file"]
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -346,8 +501,12 @@ def write_embedding_cache(
         from safetensors import safe_open
 
         for s in meta["shards"]:
-            with safe_open(str(out / s["file"]), framework="numpy") as f:
-                yield f.get_tensor(TENSOR_NAME)
+            path = out / s["file"]
+            with safe_open(str(path), framework="numpy") as f:
+                values = f.get_tensor(TENSOR_NAME)
+            rows = slice(*s["rows"])
+            _check_cached(values, path, row_episode[rows], row_frame[rows])
+            yield values
 
     _write_streamed(out / EMBEDDINGS_FILE, (meta["num_frames"], dim), chunks(), {"format": CACHE_FORMAT})
     meta["complete"] = True
@@ -358,6 +517,16 @@ def write_embedding_cache(
     return out
 
 
+def _check_cached(values: np.ndarray, path: Path, episodes: np.ndarray, frames: np.ndarray) -> None:
+    """DeasError naming ``path`` and the (episode, frame) of the first cached row ``(n, D)`` with NaN/inf."""
+    try:
+        check_finite(values, TENSOR_NAME, path, episodes, frames)
+    except DeasError as exc:
+        raise DeasError(
+            f"{exc}; the cache is damaged: delete {path.parent} and run `deas-vla embed` again"
+        ) from None
+
+
 def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict, resume: bool) -> dict | None:
     """The existing cache's meta when it may be continued, ``None`` for a fresh folder."""
     if not (out / META_FILE).is_file():
@@ -365,12 +534,16 @@ def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict, resume: bool) -> dic
             raise DeasError(f"{out}: exists and is not an embedding cache; refusing to write into it")
         return None
     meta = _read_meta(out)
-    diff = fingerprint_mismatch(meta["encoder"], enc_fp)
-    if diff:
-        raise DeasError(
-            f"{out}: refusing to mix embeddings: the cache holds encoder {_short(meta['encoder'])}, this run "
-            f"uses {_short(enc_fp)} ({diff}); choose another --output or delete {out}"
-        )
+    hint = f"choose another --output or delete {out}"
+    if meta["encoder"].get("dtype") not in (None, enc_fp.get("dtype")):
+        hint = f"pass --dtype {meta['encoder']['dtype']} to continue it, or {hint}"
+    check_fingerprint(
+        meta["encoder"],
+        enc_fp,
+        f"{out}: refusing to mix embeddings: the cache holds encoder {_short(meta['encoder'])}, this run "
+        f"uses {_short(enc_fp)}",
+        hint=hint,
+    )
     diff = _dataset_mismatch(meta["dataset"], ds_fp)
     if diff:
         raise DeasError(
@@ -397,12 +570,14 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
     ``rollouts``. The array is a copy-on-write memory map of ``embeddings.safetensors`` when the
     rows are in the cached order (always the case for a cache of the same dataset read by
     ``load_rollouts``), else a gathered copy. Raises DeasError when the folder is not a (complete)
-    cache, when the frame count differs, or when the cache was made from another dataset.
+    cache, when the frame count differs, when the cache was made from another dataset or from
+    observations that have changed since (state values, instructions, camera videos, read again
+    from ``rollouts.source``), or when it holds NaN/inf (checked per shard's rows).
     """
     cache_dir = Path(cache_dir)
     meta = _read_meta(cache_dir)
     ds = meta["dataset"]
-    if not meta.get("complete"):
+    if not meta["complete"]:
         n_done = sum((cache_dir / s["file"]).is_file() for s in meta["shards"])
         raise DeasError(
             f"{cache_dir}: unfinished embedding cache ({n_done} of {len(meta['shards'])} shards); "
@@ -414,12 +589,7 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
             f"{ds['num_episodes']} episodes (from {ds['source']}), the dataset {rollouts.source} has "
             f"{rollouts.num_frames} frames of {rollouts.num_episodes} episodes"
         )
-    from safetensors.numpy import load_file
-
-    try:
-        index = load_file(str(cache_dir / INDEX_FILE))
-    except Exception as exc:  # safetensors raises its own error types for missing or damaged files
-        raise DeasError(f"{cache_dir / INDEX_FILE}: cannot read the cache index ({exc})") from exc
+    index = _read_index(cache_dir / INDEX_FILE, ds["num_frames"])
     episodes, frames = row_index(rollouts)
     emb = _memmap(cache_dir / EMBEDDINGS_FILE)
     if emb.shape != (ds["num_frames"], meta["dim"]):
@@ -437,7 +607,7 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
                 f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): its (episode, frame) "
                 f"index differs from that of {rollouts.source}"
             )
-    if ds.get("action_key") == rollouts.keys.get("action", "action"):
+    if ds["action_key"] == rollouts.keys.get("action", "action"):
         action = rollouts.action.astype(np.float32)
         if rows is not None:
             action = action[np.argsort(rows)]
@@ -446,7 +616,54 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
                 f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): same episodes and "
                 f"frames as {rollouts.source} but different '{ds['action_key']}' values"
             )
+    diff = _inputs_mismatch(ds["inputs"], _current_inputs(ds["inputs"], rollouts))
+    if diff:
+        raise DeasError(
+            f"{cache_dir}: the cache was computed from other observations than {rollouts.source} holds now "
+            f"(same episodes, frames and actions; {diff}); build it again with `deas-vla embed`"
+        )
+    for s in meta["shards"]:
+        r = slice(*s["rows"])
+        _check_cached(emb[r], cache_dir / EMBEDDINGS_FILE, index["episode_index"][r], index["frame_index"][r])
     return (emb if rows is None else np.asarray(emb[rows])), dict(meta["encoder"])
+
+
+def _read_index(path: Path, num_frames: int) -> dict[str, np.ndarray]:
+    from safetensors.numpy import load_file
+
+    try:
+        index = load_file(str(path))
+    except Exception as exc:  # safetensors raises its own error types for missing or damaged files
+        raise DeasError(f"{path}: cannot read the cache index ({exc})") from exc
+    for key in ("episode_index", "frame_index"):
+        if key not in index or index[key].shape != (num_frames,) or index[key].dtype.kind not in "iu":
+            found = f"{index[key].dtype} {list(index[key].shape)}" if key in index else "nothing"
+            raise DeasError(f"{path}: '{key}' should be ({num_frames},) integers, found {found}")
+    return index
+
+
+def _current_inputs(recorded: dict, rollouts: Rollouts) -> dict[str, Any]:
+    """:func:`inputs_fingerprint` of the inputs a cache recorded, as ``rollouts.source`` holds them now."""
+    state_keys, image_keys = recorded["state_keys"], recorded["image_keys"]
+    needs_source = bool(image_keys) or (state_keys and rollouts.keys.get("state") != ",".join(state_keys))
+    if needs_source and not Path(rollouts.source).exists():
+        raise DeasError(
+            f"cannot check the embedding cache's inputs: {rollouts.source} (where the rows come from) is not "
+            "a dataset on disk"
+        )
+    if state_keys and rollouts.keys.get("state") != ",".join(state_keys):
+        from deas_vla.data.load import load_rollouts
+
+        rollouts = load_rollouts(
+            rollouts.source,
+            action_key=rollouts.keys.get("action", "action"),
+            state_key=",".join(state_keys),
+            reward_key=None,
+            success_key=None,
+            done_key=None,
+        )
+    source = _Source(Path(rollouts.source), rollouts, image_keys)
+    return inputs_fingerprint(source, state_keys, "task_hash" in recorded)
 
 
 def _lookup(cache_ep: np.ndarray, cache_fr: np.ndarray, ep: np.ndarray, fr: np.ndarray) -> np.ndarray | None:
@@ -484,7 +701,8 @@ class EmbedConfig:
     resume: bool = option(False, help="continue an unfinished cache in --output")
     offline: bool = option(False, help="never contact the Hugging Face hub")
     processor_arg: list[str] = option(
-        [], help="extra processor argument KEY=VALUE (JSON value), e.g. do_image_splitting=false; repeatable",
+        [],
+        help="extra processor argument KEY=VALUE (JSON value), e.g. do_image_splitting=false; repeatable",
         metavar="KEY=VALUE",
     )
 

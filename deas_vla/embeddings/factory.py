@@ -21,7 +21,7 @@ from typing import Any
 
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError
-from deas_vla.fingerprint import fingerprint_mismatch
+from deas_vla.fingerprint import check_fingerprint
 
 
 def encoder_from_spec(
@@ -86,31 +86,32 @@ def encoder_from_spec(
     )
 
 
-def encoder_from_fingerprint(
-    fingerprint: Mapping[str, Any], *, device: str | None = None, dtype: str | None = None
-) -> Encoder:
+def encoder_from_fingerprint(fingerprint: Mapping[str, Any], *, device: str | None = None) -> Encoder:
     """Rebuild the encoder a fingerprint describes, so a sampler can embed observations itself.
 
     Works for ``state`` encoders and for ``hf`` encoders whose model is in a local folder (the
-    fingerprint's ``path``) or in the Hugging Face cache. The rebuilt encoder's fingerprint must
-    equal the recorded one (same config, weights and processor), else a DeasError says what differs.
-    Policy-backbone and dataset-column features cannot be rebuilt from a fingerprint: give the
-    sampler the policy adapter or the column instead.
+    fingerprint's ``path``) or in the Hugging Face cache; a Hugging Face model runs on ``device``
+    (default: cuda when available) in the precision the fingerprint records, whatever the machine.
+    The rebuilt encoder's fingerprint must equal the recorded one (same config, weights, processor
+    and dtype), else a DeasError says what differs. Policy-backbone and dataset-column features
+    cannot be rebuilt from a fingerprint: give the sampler the policy adapter or the column instead.
     """
     source = fingerprint.get("source")
     if source == "state":
         from deas_vla.embeddings.state import StateEncoder
 
-        encoder: Encoder = StateEncoder(fingerprint["keys"], fingerprint["key_dims"])
+        keys, dims = _fields(fingerprint, "keys", "key_dims")
+        encoder: Encoder = StateEncoder(keys, dims)
     elif source == "hf":
         from deas_vla.embeddings.hf import HFEncoder
 
+        image_keys, layer, dtype = _fields(fingerprint, "image_keys", "layer", "dtype")
         path = fingerprint.get("path")
-        model = path if path and Path(path).is_dir() else fingerprint["id"]
+        model = path if path and Path(path).is_dir() else _fields(fingerprint, "id")[0]
         encoder = HFEncoder(
             model,
-            image_keys=fingerprint["image_keys"],
-            layer=int(fingerprint["layer"]),
+            image_keys=image_keys,
+            layer=int(layer),
             revision=fingerprint.get("revision"),
             processor_kwargs=fingerprint.get("processor_kwargs"),
             device=device,
@@ -127,7 +128,18 @@ def encoder_from_fingerprint(
             f"cannot rebuild an encoder for embedding source {source!r} (fingerprint {dict(fingerprint)}); "
             "known sources: 'hf', 'state', 'policy'"
         )
-    diff = fingerprint_mismatch(fingerprint, encoder.fingerprint)
-    if diff:
-        raise DeasError(f"the rebuilt encoder differs from the recorded fingerprint: {diff}")
+    check_fingerprint(
+        fingerprint, encoder.fingerprint, "the rebuilt encoder differs from the recorded fingerprint"
+    )
     return encoder
+
+
+def _fields(fingerprint: Mapping[str, Any], *names: str) -> list[Any]:
+    """The fingerprint's values of ``names``; a DeasError naming the first one it lacks."""
+    missing = [n for n in names if n not in fingerprint]
+    if missing:
+        raise DeasError(
+            f"the recorded {fingerprint.get('source')} fingerprint has no {missing[0]!r} (it was made by an "
+            f"older deas-vla or edited): {dict(fingerprint)}; embed the dataset again and retrain the critic"
+        )
+    return [fingerprint[n] for n in names]

@@ -13,7 +13,9 @@ Two processor contracts are understood:
   ``D = n_cameras * vision_hidden (+ text_hidden)``.
 
 Models run in eval mode under ``torch.inference_mode``, batched, on the chosen device and dtype
-(bfloat16 by default on CUDA, float32 on CPU); pooling happens in float32.
+(bfloat16 by default on CUDA, float32 on CPU; the fingerprint records it); pooling happens in
+float32. Weights are loaded from safetensors files only (never a pickled ``pytorch_model.bin``),
+and the fingerprint hashes their whole content.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import torch
 
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError, require
+from deas_vla.fingerprint import file_digest
 from deas_vla.pooling import masked_mean
 
 _PROCESSOR_FILES = (
@@ -108,10 +111,12 @@ class HFEncoder(Encoder):
         if isinstance(getattr(self._processor, "image_token", None), str) and self._tokenizer is not None:
             self.mode = "vlm"
             self.prompt = "chat" if getattr(self._processor, "chat_template", None) else "plain"
+            self.reads_task = True
         elif hasattr(self._model, "vision_model"):
             self.mode = "towers"
             self.prompt = "none"
             self.text = hasattr(self._model, "text_model") and self._tokenizer is not None
+            self.reads_task = self.text
         else:
             raise DeasError(
                 f"{model}: {type(self._model).__name__} with {type(self._processor).__name__} is neither a "
@@ -142,6 +147,7 @@ class HFEncoder(Encoder):
             "pooling": "mean",
             "image_keys": list(self.image_keys),
             "image_size": _size_dict(getattr(self._image_processor, "size", None)),
+            "dtype": str(self.torch_dtype).removeprefix("torch."),
             "dim": self._dim,
         }
         if self.mode == "towers":
@@ -266,6 +272,15 @@ def _load(model: str, revision: str | None, local_files_only: bool, dtype: torch
 
     folder = Path(model).expanduser()
     is_dir = folder.is_dir()
+    if is_dir and not any(folder.glob("*.safetensors")):
+        pickled = sorted(p.name for p in folder.glob("*.bin"))
+        if pickled:
+            raise DeasError(
+                f"{folder}: holds {', '.join(pickled)} but no .safetensors weights; deas-vla loads "
+                "safetensors only (a .bin file is a pickle, which can run code). Convert it once where you "
+                f'trust the file: python -c "from transformers import AutoModel; '
+                f"AutoModel.from_pretrained('{folder}').save_pretrained('{folder}')\""
+            )
     offline = local_files_only or constants.HF_HUB_OFFLINE or is_dir
     attempts = (True,) if offline else (True, False)
     errors = []
@@ -279,7 +294,7 @@ def _load(model: str, revision: str | None, local_files_only: bool, dtype: torch
                     str(folder) if is_dir else model, **kwargs
                 )
                 net = transformers.AutoModel.from_pretrained(
-                    str(folder) if is_dir else model, dtype=dtype, **kwargs
+                    str(folder) if is_dir else model, dtype=dtype, use_safetensors=True, **kwargs
                 )
                 config_file = transformers.utils.cached_file(
                     str(folder) if is_dir else model, "config.json", **kwargs
@@ -288,6 +303,13 @@ def _load(model: str, revision: str | None, local_files_only: bool, dtype: torch
             errors.append(exc)
             continue
         return net, processor, Path(config_file).parent, None if is_dir else model
+    if not is_dir and "safetensors" in str(errors[-1]):
+        raise DeasError(
+            f"cannot load encoder {model!r} as safetensors ({str(errors[-1]).splitlines()[0]}); deas-vla never "
+            f'loads pickled .bin weights. Convert them once where you trust the file: python -c "from '
+            f"transformers import AutoModel; AutoModel.from_pretrained('{model}', use_safetensors=False)"
+            ".save_pretrained('<folder>')\" and pass --encoder <folder>"
+        )
     if is_dir:
         raise DeasError(
             f"{folder}: cannot load a transformers model and processor from this folder ({errors[-1]})"
@@ -331,22 +353,14 @@ def _hash_files(folder: Path, names: Sequence[str]) -> str | None:
     return h.hexdigest()[:16] if found else None
 
 
-def _weights_hash(folder: Path, sample: int = 1 << 20) -> str | None:
-    """Digest of each weight file's name, size, first and last MiB (cheap for multi-GB models)."""
-    files = sorted(p for p in folder.iterdir() if p.suffix in (".safetensors", ".bin") and p.is_file())
+def _weights_hash(folder: Path) -> str | None:
+    """Digest of every safetensors weight file's name and whole content (the files that are loaded)."""
+    files = sorted(p for p in folder.iterdir() if p.suffix == ".safetensors" and p.is_file())
     if not files:
         return None
     h = hashlib.sha256()
     for path in files:
-        size = path.stat().st_size
-        h.update(f"{path.name}\0{size}\0".encode())
-        with open(path, "rb") as fh:
-            h.update(fh.read(sample))
-            if size > 2 * sample:
-                fh.seek(size - sample)
-                h.update(fh.read(sample))
-            else:
-                h.update(fh.read())
+        h.update(f"{path.name}\0{file_digest(path)}\0".encode())
     return h.hexdigest()[:16]
 
 

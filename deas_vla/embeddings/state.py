@@ -21,6 +21,8 @@ from deas_vla.errors import DeasError
 class StateEncoder(Encoder):
     """Concatenates ``keys`` (sizes ``key_dims``) into one ``(B, sum(key_dims))`` float32 vector."""
 
+    reads_task = False
+
     def __init__(self, keys: Sequence[str], key_dims: Sequence[int]) -> None:
         if len(keys) != len(key_dims) or not keys:
             raise DeasError(f"state encoder: {len(keys)} keys but {len(key_dims)} sizes")

@@ -11,6 +11,7 @@ libraries; PyAV ships its own.
 
 from __future__ import annotations
 
+import hashlib
 import io
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from deas_vla.errors import DeasError, require
+from deas_vla.fingerprint import array_digest, file_digest
 
 
 @dataclass
@@ -166,6 +168,57 @@ class LeRobotFrames:
         return decode_video_frames(
             path, self.rows.timestamp[rows] + offset, self.fps, f"episode {ep_id} camera '{key}'"
         )
+
+    def camera_digest(self, key: str) -> str:
+        """Hash of everything the frames of camera ``key`` are decoded from, 16 hex digits.
+
+        Covers every row's episode, frame index and timestamp and, for a video camera, each
+        episode's video file (path relative to the dataset root, start offset and whole content;
+        see :func:`deas_vla.fingerprint.file_digest`), for an image column every cell's bytes (or
+        the content of the image file it names). Swapped or re-encoded videos change it; moving the
+        dataset folder does not.
+        """
+        self.check_keys([key])
+        h = hashlib.sha256(
+            array_digest(self.rows.episode_index, self.rows.frame_index, self.rows.timestamp).encode()
+        )
+        if key in self.image_keys:
+            for cell in self._image_cell_digests(key):
+                h.update(cell)
+            return h.hexdigest()[:16]
+        for e in range(self.num_episodes):
+            path, offset = self._video_segment(e, key)
+            ep_id = int(self.episode_ids[e])
+            if not path.is_file():
+                raise DeasError(f"episode {ep_id} camera '{key}': video file {path} is missing")
+            relative = path.relative_to(self.root).as_posix()
+            h.update(f"{ep_id}\0{relative}\0{offset!r}\0{file_digest(path)}\0".encode())
+        return h.hexdigest()[:16]
+
+    def _image_cell_digests(self, key: str) -> list[bytes]:
+        """SHA-256 of each row's image cell of column ``key`` (rows in :attr:`rows` order)."""
+        import pyarrow.parquet as pq
+
+        per_file = []
+        for path in self.rows.files:
+            try:
+                cells = pq.read_table(path, columns=[key]).column(key).to_pylist()
+            except Exception as exc:  # pyarrow raises several types for a truncated or foreign file
+                raise DeasError(f"{path}: cannot read image column '{key}' ({exc})") from exc
+            digests = []
+            for cell in cells:
+                data = cell.get("bytes") if isinstance(cell, dict) else cell
+                if data:
+                    digests.append(hashlib.sha256(data).digest())
+                elif isinstance(cell, dict) and cell.get("path"):
+                    digests.append(bytes.fromhex(file_digest(self.root / cell["path"])))
+                else:
+                    raise DeasError(f"{path}: image column '{key}' has an empty cell")
+            per_file.append(digests)
+        return [
+            per_file[f][r]
+            for f, r in zip(self.rows.file_id.tolist(), self.rows.file_row.tolist(), strict=True)
+        ]
 
     def _video_segment(self, e: int, key: str) -> tuple[Path, float]:
         if key not in self._video_segments:
