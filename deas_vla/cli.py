@@ -29,6 +29,7 @@ _MODULES = [
     "deas_vla.data.inspect",
     "deas_vla.embeddings.cache",
     "deas_vla.train",
+    "deas_vla.finetune",
     "deas_vla.recipes.demo",
     "deas_vla.recipes.robocasa",
 ]
