@@ -30,6 +30,7 @@ _MODULES = [
     "deas_vla.embeddings.cache",
     "deas_vla.train",
     "deas_vla.finetune",
+    "deas_vla.guided",
     "deas_vla.recipes.demo",
     "deas_vla.recipes.robocasa",
 ]
