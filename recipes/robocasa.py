@@ -446,7 +446,7 @@ class AdapterChunkPolicy:
     def __init__(self, loaded: LoadedPolicy) -> None:
         import torch
 
-        from deas_vla.adapters.base import as_adapter
+        from deas_vla.adapters.factory import as_adapter
 
         self.adapter = as_adapter(loaded.policy, **loaded.adapter_kwargs)
         self.groot = loaded.groot_actions
@@ -488,7 +488,9 @@ class CheckConfig:
 class RobocasaEnvOptions:
     """Settings shared by ``collect`` and ``evaluate``."""
 
-    task: str = option("", help="atomic task, RoboCasa 0.2 or 1.0 name (see `deas-vla robocasa tasks`)", required=True)
+    task: str = option(
+        "", help="atomic task, RoboCasa 0.2 or 1.0 name (see `deas-vla robocasa tasks`)", required=True
+    )
     policy: str = option("", help="lerobot:<checkpoint> or <module>:<factory>", required=True)
     output: str = option("", help="output folder", required=True)
     camera_size: int = option(128, help="camera height and width")
@@ -574,45 +576,44 @@ def _cmd_evaluate(cfg: EvaluateConfig) -> int:
 
 
 def evaluate_robocasa(cfg: EvaluateConfig) -> int:
-    """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on unseen objects over the evaluation plan."""
+    """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on unseen objects over the evaluation plan;
+    the methods are entries of :data:`deas_vla.recipes.evaluate.METHODS`."""
     from deas_vla import Critic
     from deas_vla.recipes.evaluate import (
-        BaseRunner,
-        FirstActionRunner,
-        MethodResult,
-        SamplerRunner,
+        MethodInputs,
+        PolicyHandle,
+        build_runners,
+        decision_stats,
         evaluate_method,
-        format_table,
-        write_report,
+        new_result,
+        select_methods,
     )
-    from deas_vla.sampler import ValueGuidedSampler
+    from deas_vla.recipes.report import format_table, write_report
 
     loaded = load_policy(cfg.policy)
-    policy = AdapterChunkPolicy(loaded)
-    critic = Critic.from_pretrained(cfg.critic)
-    encoder = _encoder_for(critic)
-    plan = eval_plan(cfg.episodes, cfg.seeds)
-    methods: dict[str, Any] = {"base": BaseRunner(policy, execute_steps=cfg.execute_steps)}
-    for selection in ("greedy", "softmax"):
-        sampler = ValueGuidedSampler(
-            loaded.policy,
-            critic,
-            n=cfg.n,
-            selection=selection,
-            temperature=cfg.temperature,
-            execute_steps=cfg.execute_steps,
-            encoder=encoder,
-            **loaded.adapter_kwargs,
-        )
-        methods[f"deas-{selection}"] = SamplerRunner(
-            sampler, policy, postprocess=groot_action_to_env if loaded.groot_actions else None
-        )
+    policy = PolicyHandle(
+        chunk=AdapterChunkPolicy(loaded),
+        sampler_policy=loaded.policy,
+        adapter_kwargs=loaded.adapter_kwargs,
+        postprocess=groot_action_to_env if loaded.groot_actions else None,
+    )
+    critics = {"deas": Critic.from_pretrained(cfg.critic)}
+    names = ["base", "deas-greedy", "deas-softmax"]
     if cfg.critic_h1:
-        h1 = Critic.from_pretrained(cfg.critic_h1)
-        methods["iql-h1"] = FirstActionRunner(
-            policy, h1, cfg.n, cfg.execute_steps, encoder=_encoder_for(h1)
-        )
-    results = {name: MethodResult(name=name, seeds=[], successes=[], lengths=[]) for name in methods}
+        critics["h1"] = Critic.from_pretrained(cfg.critic_h1)
+        names.append("iql-h1")
+    methods = select_methods(names)
+    inputs = MethodInputs(
+        policies={"base": policy},
+        critics=critics,
+        n=cfg.n,
+        temperature=cfg.temperature,
+        execute_steps=cfg.execute_steps,
+        encoder_for=_encoder_for,
+    )
+    runners = build_runners(methods, inputs)
+    plan = eval_plan(cfg.episodes, cfg.seeds)
+    results = {m.name: new_result(m, cfg.n) for m in methods}
     for scene in sorted({t.scene for t in plan}):
         env = RoboCasaEnv(
             RoboCasaConfig(
@@ -624,23 +625,21 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
             )
         )
         trial_seeds = [t.seed for t in plan if t.scene == scene]
-        for name, runner in methods.items():
+        for name, runner in runners.items():
             r, _ = evaluate_method(env, runner, f"{name} scene {scene}", trial_seeds, progress=cfg.progress)
             results[name].seeds += r.seeds
             results[name].successes += r.successes
             results[name].lengths += r.lengths
             results[name].seconds += r.seconds
         env.close()
-    for name, runner in methods.items():
-        decisions = getattr(runner, "decisions", [])
-        if decisions and name != "base":
-            results[name].score_spread = float(np.mean([d["spread"] for d in decisions]))
-            results[name].diversity = float(np.mean([d["diversity"] for d in decisions]))
+    for name, runner in runners.items():
+        decision_stats(results[name], getattr(runner, "decisions", []))
     ordered = list(results.values())
     meta = {
         "title": f"RoboCasa {cfg.task}: base vs value-guided sampling",
         "policy": cfg.policy,
         "critic": cfg.critic,
+        "methods": "; ".join(f"{m.name} ({m.cost(cfg.n)}x): {m.description}" for m in methods),
         "evaluation": f"{len(plan)} episodes: {cfg.episodes} per seed group x {cfg.seeds} groups over scenes "
         f"{list(EVAL_SCENES)}, unseen objects",
         "selection": f"N={cfg.n}, softmax temperature {cfg.temperature}",
@@ -661,8 +660,12 @@ def _encoder_for(critic: Any) -> Any:
 
 
 COMMANDS = [
-    Command("robocasa tasks", TasksConfig, _cmd_tasks, help="list the atomic tasks with both names and horizons"),
-    Command("robocasa check", CheckConfig, _cmd_check, help="check that RoboCasa and its assets are installed"),
+    Command(
+        "robocasa tasks", TasksConfig, _cmd_tasks, help="list the atomic tasks with both names and horizons"
+    ),
+    Command(
+        "robocasa check", CheckConfig, _cmd_check, help="check that RoboCasa and its assets are installed"
+    ),
     Command(
         "robocasa collect",
         CollectConfig,

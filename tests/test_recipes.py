@@ -17,14 +17,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes import robocasa as rc  # noqa: E402
-from deas_vla.recipes.evaluate import (  # noqa: E402
-    MethodResult,
-    comparisons,
-    format_table,
-    mcnemar_p,
-    wilson_interval,
-    write_report,
-)
+from deas_vla.recipes.report import format_table, write_report  # noqa: E402
 from deas_vla.recipes.robosuite_env import (  # noqa: E402
     ENV_STATE_KEY,
     STATE_KEY,
@@ -36,6 +29,7 @@ from deas_vla.recipes.robosuite_env import (  # noqa: E402
     task_spec,
 )
 from deas_vla.recipes.scripted import ScriptedConfig, ScriptedPolicy  # noqa: E402
+from deas_vla.recipes.stats import MethodResult, comparisons, mcnemar_p, wilson_interval  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -267,7 +261,7 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
         mcnemar_p(results[0].successes, results[1].successes)
     )
     table = format_table(results)
-    assert "base policy" in table and "90.0%" in table and "+40.0" in table and "9/10" in table
+    assert "deas-greedy" in table and "90.0%" in table and "+40.0" in table and "9/10" in table
     traces = [np.linspace(-10, 0, 30), np.linspace(-30, -20, 50)]
     paths = write_report(tmp_path, results, {"title": "t"}, traces, [True, False], ["a note"])
     for key in ("success_plot", "value_plot"):
@@ -420,11 +414,13 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     out = run_demo(cfg)
     run = out["run_dir"]
     assert load_rollouts(run / "rollouts").num_episodes == 4
-    for name, h in (("critic_h16", 16), ("critic_h1", 1)):
+    for name, h in (("critic_h16", 16), ("critic_h1", 1), ("critic_qc", 16)):
         critic = Critic.from_pretrained(run / name)
         assert critic.config.horizon == h and critic.config.embedding_fingerprint["key"] == ENV_STATE_KEY
+    assert Critic.from_pretrained(run / "critic_qc").config.metadata["objective"] == "qc"
     rec = json.loads((run / "results.json").read_text())
-    assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy", "deas-softmax", "iql-h1"]
+    assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy", "deas-softmax", "iql-h1", "qc"]
+    assert [r["inference_cost"] for r in rec["results"]] == [1, 3, 3, 3, 3]
     assert all(r["episodes"] == 2 for r in rec["results"])
     assert rec["per_episode"]["base"]["seeds"] == seeds("eval", 2, "Lift")
     assert all(not math.isnan(r["success_rate"]) for r in rec["results"])
@@ -447,9 +443,9 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
 
 def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv) -> None:
     from deas_vla import Critic, CriticConfig
-    from deas_vla.recipes.demo import DiffusionChunkPolicy, train_diffusion_bc
-    from deas_vla.recipes.evaluate import SamplerRunner
+    from deas_vla.recipes.diffusion import DiffusionChunkPolicy, train_diffusion_bc
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+    from deas_vla.recipes.runners import SamplerRunner
     from deas_vla.sampler import ValueGuidedSampler
 
     data = collect(

@@ -1,0 +1,138 @@
+"""Statistics of an evaluation: per-method outcomes, Wilson intervals and the paired McNemar test.
+
+All methods of one evaluation run on the same seeds, so their outcomes are paired episode by
+episode; a difference from ``base`` is tested with the exact McNemar test, i.e. the two-sided
+binomial test of the discordant pairs (seeds where exactly one of the two succeeded) against 1/2.
+Pure functions of counts and outcome lists: no simulator, no torch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from deas_vla.errors import DeasError
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """The Wilson score interval of a binomial proportion (95% by default); ``(0, 1)`` for ``n = 0``."""
+    if n == 0:
+        return 0.0, 1.0
+    if not 0 <= successes <= n:
+        raise DeasError(f"successes must be in [0, {n}], got {successes}")
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def mcnemar_exact(only_a: int, only_b: int) -> float:
+    """Two-sided exact McNemar p-value from the discordant counts: ``only_a`` pairs where only the
+    first method succeeded, ``only_b`` where only the second did.
+
+    Under the null both kinds are equally likely, so ``min(only_a, only_b)`` is Binomial(n, 1/2)
+    with ``n = only_a + only_b``; p = 2 P(X <= min), capped at 1 (1 when there is no discordant pair).
+    """
+    if only_a < 0 or only_b < 0:
+        raise DeasError(f"discordant counts must be >= 0, got {only_a} and {only_b}")
+    n = only_a + only_b
+    if n == 0:
+        return 1.0
+    k = min(only_a, only_b)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def discordant(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int]:
+    """``(only a succeeded, only b succeeded)`` over paired outcomes (the same seeds)."""
+    x, y = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if x.shape != y.shape:
+        raise DeasError(f"paired outcomes must have the same length, got {x.shape} and {y.shape}")
+    return int((x & ~y).sum()), int((~x & y).sum())
+
+
+def mcnemar_p(a: Sequence[bool], b: Sequence[bool]) -> float:
+    """Two-sided exact McNemar p-value for paired binary outcomes ``a`` and ``b`` (same seeds)."""
+    return mcnemar_exact(*discordant(a, b))
+
+
+@dataclass
+class MethodResult:
+    """Outcomes of one method over the evaluation seeds, and its inference cost (policy samples
+    per decision: 1 for a policy alone, N for best-of-N)."""
+
+    name: str
+    seeds: list[int]
+    successes: list[bool]
+    lengths: list[int]
+    seconds: float = 0.0
+    score_spread: float | None = None
+    diversity: float | None = None
+    cost: int = 1
+    label: str | None = None
+
+    @property
+    def n(self) -> int:
+        return len(self.successes)
+
+    @property
+    def k(self) -> int:
+        return int(sum(self.successes))
+
+    @property
+    def rate(self) -> float:
+        return self.k / self.n if self.n else 0.0
+
+    @property
+    def interval(self) -> tuple[float, float]:
+        return wilson_interval(self.k, self.n)
+
+    @property
+    def mean_length(self) -> float:
+        return float(np.mean(self.lengths)) if self.lengths else 0.0
+
+    def summary(self) -> dict:
+        lo, hi = self.interval
+        succ_len = [n for n, s in zip(self.lengths, self.successes, strict=True) if s]
+        return {
+            "method": self.name,
+            "label": self.label or self.name,
+            "episodes": self.n,
+            "successes": self.k,
+            "success_rate": self.rate,
+            "ci95": [lo, hi],
+            "mean_length": self.mean_length,
+            "mean_success_length": float(np.mean(succ_len)) if succ_len else None,
+            "inference_cost": self.cost,
+            "seconds": self.seconds,
+            "score_spread": self.score_spread,
+            "candidate_std": self.diversity,
+        }
+
+
+def comparisons(results: Sequence[MethodResult], reference: str = "base") -> dict[str, dict[str, float]]:
+    """Per method: paired difference in success rate from ``reference``, the discordant counts and
+    the exact McNemar p-value. Empty when ``reference`` was not evaluated."""
+    ref = next((r for r in results if r.name == reference), None)
+    out: dict[str, dict[str, float]] = {}
+    if ref is None:
+        return out
+    for r in results:
+        if r.name == reference:
+            continue
+        if r.seeds != ref.seeds:
+            raise DeasError(
+                f"{r.name} and {reference} were evaluated on different seeds; outcomes are not paired"
+            )
+        only_ref, only_r = discordant(ref.successes, r.successes)
+        out[r.name] = {
+            "difference": r.rate - ref.rate,
+            "only_reference": only_ref,
+            "only_method": only_r,
+            "mcnemar_p": mcnemar_exact(only_ref, only_r),
+        }
+    return out

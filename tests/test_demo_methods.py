@@ -1,0 +1,256 @@
+"""The evaluated-method table, its statistics (McNemar on known counts), the QC critic's target, and
+the demo's ``--methods`` / ``--rounds`` / ``--observation`` on real robosuite and lerobot."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("robosuite")
+pytest.importorskip("lerobot")
+pytestmark = [pytest.mark.sim, pytest.mark.lerobot]
+
+from deas_vla.critic import Critic, CriticConfig  # noqa: E402
+from deas_vla.data.chunks import ChunkBatch  # noqa: E402
+from deas_vla.errors import DeasError  # noqa: E402
+from deas_vla.recipes.evaluate import (  # noqa: E402
+    METHODS,
+    Method,
+    MethodInputs,
+    PolicyHandle,
+    build_runner,
+    select_methods,
+)
+from deas_vla.recipes.qc import QCLearner, policy_chunk_table, sampler_for  # noqa: E402
+from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, STATE_KEY  # noqa: E402
+from deas_vla.recipes.stats import MethodResult, comparisons, discordant, mcnemar_exact, mcnemar_p  # noqa: E402
+
+
+# ---- statistics -----------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("only_a", "only_b", "p"),
+    [
+        (0, 0, 1.0),  # no discordant pair
+        (0, 5, 0.0625),  # 2 / 2^5
+        (5, 0, 0.0625),
+        (1, 9, 0.021484375),  # 2 (1 + 10) / 2^10
+        (3, 7, 0.34375),  # 2 (1 + 10 + 45 + 120) / 2^10
+        (5, 5, 1.0),  # capped at 1
+        (2, 12, 0.012939453125),  # 2 (1 + 14 + 91) / 2^14
+        (0, 20, 2 / 2**20),
+    ],
+)
+def test_mcnemar_exact_on_known_counts(only_a: int, only_b: int, p: float) -> None:
+    assert mcnemar_exact(only_a, only_b) == pytest.approx(p, rel=1e-12)
+
+
+def test_mcnemar_matches_scipy_binomtest_and_pairs_outcomes() -> None:
+    scipy_stats = pytest.importorskip("scipy.stats")
+    for a, b in [(1, 9), (4, 11), (7, 3), (10, 25)]:
+        ref = scipy_stats.binomtest(min(a, b), a + b, 0.5).pvalue
+        assert mcnemar_exact(a, b) == pytest.approx(ref, rel=1e-9)
+    base = [True, True, False, False, True, False]
+    other = [True, False, True, True, True, True]
+    assert discordant(base, other) == (1, 3)
+    assert mcnemar_p(base, other) == mcnemar_exact(1, 3) == 0.625
+    with pytest.raises(DeasError, match=">= 0"):
+        mcnemar_exact(-1, 2)
+    with pytest.raises(DeasError, match="same length"):
+        discordant([True], [True, False])
+    seeds = list(range(6))
+    comp = comparisons(
+        [MethodResult("base", seeds, base, [1] * 6), MethodResult("qc", seeds, other, [1] * 6, cost=10)]
+    )
+    assert comp["qc"] == {
+        "difference": pytest.approx(2 / 6),
+        "only_reference": 1,
+        "only_method": 3,
+        "mcnemar_p": 0.625,
+    }
+
+
+# ---- the method table -------------------------------------------------------------------------------
+def test_method_table_costs_and_selection() -> None:
+    assert list(METHODS)[:5] == ["base", "deas-greedy", "deas-softmax", "iql-h1", "qc"]
+    assert {m.name: m.cost(10) for m in METHODS.values()} == {
+        "base": 1,
+        "deas-greedy": 10,
+        "deas-softmax": 10,
+        "iql-h1": 10,
+        "qc": 10,
+    }
+    assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
+    # base always comes first; table order, each once
+    assert [m.name for m in select_methods(["qc", "deas-greedy", "qc"])] == ["base", "deas-greedy", "qc"]
+    with pytest.raises(DeasError, match=r"unknown method 'nope' in --methods; valid: base, deas-greedy"):
+        select_methods(["base", "nope"])
+    with pytest.raises(ValueError, match="selection"):
+        Method("x", "x", critic="deas", selection="best")
+    with pytest.raises(ValueError, match="critic goes with"):
+        Method("x", "x", critic=None, selection="greedy")
+
+
+def _critic(horizon: int = 16, width: int = 16) -> Critic:
+    return Critic(
+        CriticConfig(
+            embedding_dim=10,
+            state_dim=9,
+            action_dim=7,
+            horizon=horizon,
+            q_hidden=(width,),
+            v_hidden=(width,),
+            embedding_fingerprint={"source": "column", "key": ENV_STATE_KEY, "dim": 10},
+        )
+    )
+
+
+def test_build_runner_from_the_table() -> None:
+    from deas_vla.recipes.runners import BaseRunner, FirstActionRunner, SamplerRunner
+    from deas_vla.recipes.scripted import ScriptedPolicy
+
+    policy = PolicyHandle(chunk=ScriptedPolicy("Lift"))
+    inputs = MethodInputs(policies={"base": policy}, critics={"deas": _critic(), "h1": _critic(1)}, n=4)
+    assert isinstance(build_runner(METHODS["base"], inputs), BaseRunner)
+    greedy = build_runner(METHODS["deas-greedy"], inputs)
+    assert isinstance(greedy, SamplerRunner) and greedy.sampler.n == 4
+    assert build_runner(METHODS["deas-softmax"], inputs).sampler.selection == "softmax"
+    assert isinstance(build_runner(METHODS["iql-h1"], inputs), FirstActionRunner)
+    with pytest.raises(DeasError, match=r"method qc needs the 'qc' critic \(have: deas, h1\)"):
+        build_runner(METHODS["qc"], inputs)
+    with pytest.raises(DeasError, match="needs the policy 'bc-all'"):
+        build_runner(Method("x", "x", policy="bc-all"), inputs)
+
+
+# ---- the QC critic ----------------------------------------------------------------------------------
+def _batch(b: int, terminal: list[bool]) -> ChunkBatch:
+    g = torch.Generator().manual_seed(0)
+    return ChunkBatch(
+        embedding=torch.randn(b, 10, generator=g),
+        state=torch.randn(b, 9, generator=g),
+        chunks=torch.randn(b, 16, 7, generator=g),
+        chunk_return=torch.linspace(-3, -1, b),
+        discount=torch.tensor([0.0 if t else 0.99**16 for t in terminal]),
+        next_embedding=torch.randn(b, 10, generator=g),
+        next_state=torch.randn(b, 9, generator=g),
+    )
+
+
+def test_qc_target_bootstraps_from_the_best_policy_chunk() -> None:
+    torch.manual_seed(0)
+    critic = _critic(width=32)
+    learner = QCLearner(critic)
+    b, k = 5, 3
+    batch = _batch(b, [False, True, False, False, False])
+    now, nxt = torch.randn(b, k, 16, 7), torch.randn(b, k, 16, 7)
+    y, bootstrap, v_probs = learner.targets(batch, now, nxt)
+    # by hand: lower target head per policy chunk at s_{t+H}, then the best chunk
+    q = critic.hl.to_value(critic.q_logits(batch.next_embedding, batch.next_state, nxt, net=learner.target_q))
+    expected = q.min(0).values.max(-1).values
+    torch.testing.assert_close(bootstrap, expected)
+    torch.testing.assert_close(y, batch.chunk_return + batch.discount * expected)
+    assert y[1] == batch.chunk_return[1]  # a terminal chunk is not bootstrapped
+    # the bootstrap is the max over chunks: adding a better chunk can only raise it
+    best = q.min(0).values.argmax(-1)
+    y2, boot2, _ = learner.targets(batch, now, torch.cat([nxt, nxt[torch.arange(b), best][:, None]], 1))
+    torch.testing.assert_close(boot2, bootstrap)
+    assert v_probs.shape == (b, critic.config.num_bins) and torch.allclose(v_probs.sum(-1), torch.ones(b))
+    # one optimiser step moves Q; the target network does not learn by gradient
+    loss, stats = learner(batch, now, nxt)
+    loss.backward()
+    assert all(p.grad is None for p in learner.target_q.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in critic.q.parameters())
+    assert math.isfinite(float(stats["value/bootstrap_max_q"]))
+
+
+def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
+    from deas_vla.recipes.scripted import ScriptedPolicy
+
+    obs = {STATE_KEY: np.zeros((5, 9), np.float32), ENV_STATE_KEY: np.zeros((5, 10), np.float32)}
+    obs[STATE_KEY][:, :3] = [0.0, 0.0, 1.0]
+    obs[ENV_STATE_KEY][:, :3] = [0.0, 0.0, 0.83]
+    table = policy_chunk_table(
+        sampler_for(ScriptedPolicy("Lift"), seed=1), obs, np.array([0, 2, 4]), 4, 16, block=2
+    )
+    assert table.shape == (3, 4, 16, 7) and table.dtype == np.float32
+    assert np.abs(table[0, 0] - table[0, 1]).max() > 1e-4  # candidates differ
+    again = policy_chunk_table(sampler_for(ScriptedPolicy("Lift"), seed=1), obs, np.array([0, 2, 4]), 4, 16)
+    np.testing.assert_array_equal(table, again)  # reproducible from the seed
+
+    class Batched:
+        calls: list[int] = []
+
+        def sample_batch(self, o, k, generator=None):
+            Batched.calls.append(len(o[STATE_KEY]))
+            return np.ones((len(o[STATE_KEY]), k, 20, 7), np.float32)
+
+    t = policy_chunk_table(sampler_for(Batched(), batch_size=2), obs, np.arange(5), 3, 16)
+    assert t.shape == (5, 3, 16, 7) and Batched.calls == [2, 2, 1]  # one call per batch, cut to H
+    with pytest.raises(DeasError, match="the critic needs H = 32"):
+        policy_chunk_table(sampler_for(Batched()), obs, np.arange(2), 1, 32)
+
+
+# ---- the demo's options ---------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--methods", "base,nope"], "error: unknown method 'nope' in --methods; valid: base, deas-greedy"),
+        (["--rounds", "0"], "error: --rounds must be >= 1, got 0"),
+        (["--rounds", "2"], "error: --rounds 2 is not implemented in this version"),
+        (["--observation", "rgb"], "error: unknown --observation 'rgb'; valid: state, pixels"),
+        (["--observation", "pixels"], "error: --observation pixels is not implemented in this version"),
+        (["--qc-samples", "0"], "error: --qc-samples must be >= 1, got 0"),
+    ],
+)
+def test_demo_refuses_bad_options_with_one_error_line(
+    args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    from deas_vla.cli import main
+
+    assert main(["demo", "--quick", "--output", str(tmp_path), *args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(message), err
+    assert not any(tmp_path.iterdir())  # refused before any work
+
+
+def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
+    from deas_vla.recipes.demo import DemoConfig, demo_command, run_demo
+
+    cfg = DemoConfig(
+        quick=True,
+        output=str(tmp_path / "demo"),
+        methods=("qc",),
+        episodes=4,
+        eval_episodes=2,
+        critic_steps=3,
+        critic_width=32,
+        critic_depth=1,
+        batch_size=16,
+        n=3,
+        qc_samples=2,
+        max_steps=32,
+        workers=1,
+        progress=False,
+    )
+    assert "--methods qc" in demo_command(cfg)
+    out = run_demo(cfg)
+    run = out["run_dir"]
+    assert (run / "critic_qc" / "model.safetensors").is_file() and (
+        run / "critic_qc" / "policy_chunks.npy"
+    ).is_file()
+    assert not (run / "critic_h16").exists() and not (run / "critic_h1").exists()
+    rec = json.loads((run / "results.json").read_text())
+    assert [(r["method"], r["inference_cost"]) for r in rec["results"]] == [("base", 1), ("qc", 3)]
+    assert "qc" in rec["paired_vs_base"] and "value_plot" not in out["paths"]  # V traces need the DEAS critic
+    lines = out["table"].splitlines()
+    assert lines[1].split()[-2:] == ["len", "cost"] and lines[-1].endswith("3x")
+    assert "QC critic" in (run / "report.md").read_text()
+    # the chunk table is reused by a rerun that retrains the critic
+    stamp = (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns
+    (run / "critic_qc" / "eval.json").unlink()
+    run_demo(cfg)
+    assert (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns == stamp
