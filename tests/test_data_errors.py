@@ -386,7 +386,7 @@ def _set_column(path: Path, column: str, values: np.ndarray) -> None:
 
 
 @pytest.mark.parametrize("role", ["next.success", "next.done"])
-def test_nan_in_a_float_flag_column_is_refused_not_read_as_true(tmp_path, role):
+def test_nan_in_a_float_flag_column_is_refused_not_read_as_true(capsys, tmp_path, role):
     root = write_lerobot_v21(tmp_path / "v21", make_episodes(3, lengths=[6, 7, 8]))
     path = root / "data" / "chunk-000" / "episode_000001.parquet"
     values = pq.read_table(path).column(role).to_numpy().astype(np.float32)
@@ -397,6 +397,7 @@ def test_nan_in_a_float_flag_column_is_refused_not_read_as_true(tmp_path, role):
     _set_column(path, role, values)
     message = load_error(root)
     assert f"{path}: key '{role}' has 0.5 at episode 1 frame 2, expected 0 or 1" in message
+    assert f"key '{role}' has 0.5 at episode 1 frame 2" in inspect_error(capsys, root)  # one `error:` line
     values[2] = 1.0  # a float 0/1 flag column is fine
     _set_column(path, role, values)
     assert load_rollouts(root).success[6 + 2] == (role == "next.success")
@@ -441,6 +442,12 @@ def test_info_json_feature_that_is_not_a_mapping_or_has_a_bad_shape(tmp_path, v2
         assert f"{info_path}: {expected}" in load_error(v21)
         with pytest.raises(DeasError, match="feature 'action'"):
             list_keys(v21)
+
+
+def test_v21_data_path_that_is_not_a_string(v21):
+    info_path = v21 / "meta" / "info.json"
+    info_path.write_text(json.dumps(json.loads(info_path.read_text()) | {"data_path": 5}))
+    assert f"{info_path}: 'data_path' is 5, expected a string" in load_error(v21)
 
 
 @pytest.mark.parametrize("value", ["1000", 2.5, 0, True])

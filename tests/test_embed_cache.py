@@ -329,12 +329,25 @@ def state_cache(video_dataset, tmp_path) -> tuple[Path, Path]:  # noqa: F811
     return root, write_embedding_cache(root, enc, tmp_path / "cache", shard_frames=5, progress=False)
 
 
-def test_nan_in_a_cache_is_refused_on_load_naming_file_episode_and_frame(state_cache) -> None:
+def test_nan_in_a_cache_is_refused_on_load_naming_file_episode_and_frame(state_cache, capsys) -> None:
     root, cache = state_cache
     _poke_nan(cache / "embeddings.safetensors", 4 + 2)  # episode 1, frame 2
     message = _error(load_embedding_cache, cache, load_rollouts(root))
     assert f"{cache / 'embeddings.safetensors'}: key 'embedding' has nan at episode 1 frame 2" in message
     assert "the cache is damaged" in message
+    argv = [
+        "train-critic",
+        "--dataset",
+        str(root),
+        "--embeddings",
+        str(cache),
+        "--output",
+        str(root.parent / "run"),
+    ]
+    capsys.readouterr()
+    assert main([*argv, "--steps", "2", "--horizon", "2", "--no-progress"]) == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(err) == 1 and err[0] == f"error: {message}"
 
 
 def test_an_encoder_returning_nan_writes_nothing_and_a_nan_shard_is_refused(video_dataset, tmp_path) -> None:  # noqa: F811
@@ -455,6 +468,10 @@ def test_resume_with_another_precision_is_refused(video_dataset, tiny_vlm, tmp_p
             "'shards[0].file' is \"../../victim\", expected 'shards/<name>'",
         ),
         (lambda meta: meta | {"version": 1}, "not a deas-vla embedding cache of version 2"),
+        (
+            lambda meta: meta | {"shards": meta["shards"][:1]},
+            "'shards' do not cover episodes 0..3 and rows 0..15",
+        ),
     ],
 )
 def test_malformed_meta_json_is_one_error_naming_file_and_field(state_cache, edit, expected) -> None:

@@ -636,3 +636,8 @@ def test_frames_of_a_folder_with_a_bad_fps_or_video_path(video_dataset, tmp_path
     info_path.write_text(json.dumps(info | {"video_path": "videos/{camera}/{chunk_index}.mp4"}))
     with pytest.raises(DeasError, match=r"bad video_path template 'videos/\{camera\}/\{chunk_index\}.mp4'"):
         LeRobotFrames(root).episode_frames(0, FRONT)
+    info_path.write_text(json.dumps(info | {"video_path": 5}))
+    with pytest.raises(
+        DeasError, match=r"camera 'observation.images.front' is a video but 'video_path' is 5"
+    ):
+        LeRobotFrames(root).episode_frames(0, FRONT)

@@ -402,9 +402,13 @@ def _read_episodes_meta(folder: _Folder) -> _EpisodesMeta | None:
 def _data_files(folder: _Folder, meta: _EpisodesMeta | None) -> list[Path]:
     if folder.version == "v3.0" or meta is None:
         return sorted((folder.root / "data").glob("*/*.parquet"))
-    template = str(
+    template = (
         folder.info.get("data_path") or "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     )
+    if not isinstance(template, str):
+        raise DeasError(
+            f"{folder.root / 'meta' / 'info.json'}: 'data_path' is {json.dumps(template)}, expected a string"
+        )
     chunk = chunks_size(folder.info, folder.root)
     files = []
     for episode in np.sort(meta.ids):

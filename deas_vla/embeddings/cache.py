@@ -221,6 +221,13 @@ def _read_meta(cache_dir: Path) -> dict:
                 and 0 <= pair[0] <= pair[1]
             ):
                 raise DeasError(f"{path}: '{where}.{key}' is {_show(pair)}, expected [first, end]")
+    ends = [(0, 0)] + [(s["episodes"][1], s["rows"][1]) for s in meta["shards"]]
+    starts = [(s["episodes"][0], s["rows"][0]) for s in meta["shards"]]
+    total = (meta["dataset"]["num_episodes"], meta["num_frames"])
+    if not meta["shards"] or starts != ends[:-1] or ends[-1] != total:
+        raise DeasError(
+            f"{path}: 'shards' do not cover episodes 0..{total[0]} and rows 0..{total[1]} one after another"
+        )
     return meta
 
 

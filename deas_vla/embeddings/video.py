@@ -231,9 +231,10 @@ class LeRobotFrames:
 
     def _read_video_segments(self, key: str) -> dict[int, tuple[Path, float]]:
         template = self.info.get("video_path")
-        if not template:
+        if not template or not isinstance(template, str):
             raise DeasError(
-                f"{self.root}/meta/info.json: camera '{key}' is a video but 'video_path' is missing"
+                f"{self.root}/meta/info.json: camera '{key}' is a video but 'video_path' is {template!r}, "
+                "not a path template"
             )
         if self.format == "lerobot-v2.1":
             from deas_vla.data.lerobot import chunks_size
