@@ -134,13 +134,3 @@ def task_list(task: Any, batch: int) -> list[str]:
     if len(tasks) != batch:
         raise DeasError(f"observation 'task' holds {len(tasks)} strings for a batch of {batch}")
     return tasks
-
-
-def __getattr__(name: str) -> Any:
-    # `deas-vla embed` (cache.run) still imports the factory from here; imported lazily, since the
-    # factory imports the encoders, which import this module. Import deas_vla.embeddings.factory.
-    if name in ("encoder_from_spec", "encoder_from_fingerprint"):
-        from deas_vla.embeddings import factory
-
-        return getattr(factory, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

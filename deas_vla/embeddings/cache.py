@@ -720,7 +720,7 @@ class EmbedConfig:
 
 
 def run(cfg: EmbedConfig) -> int:
-    from deas_vla.embeddings.base import encoder_from_spec
+    from deas_vla.embeddings.factory import encoder_from_spec
 
     processor_kwargs = {}
     for item in cfg.processor_arg:
