@@ -3,13 +3,13 @@ import itertools
 import numpy as np
 import pytest
 import torch
-from tests.fixtures.problems import dual_discounted
 
 from deas_vla import DeasError
 from deas_vla.data.chunks import ChunkIndex
 from deas_vla.data.episodes import Rollouts
 from deas_vla.data.rewards import label_rewards
 from deas_vla.support import data_centric_support, universal_support
+from tests.fixtures.problems import dual_discounted
 
 
 def _rollouts(lengths, success_last, reward=None, **kw) -> Rollouts:

@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tests.fixtures.problems import countdown_rollouts, dual_discounted
 from safetensors.torch import load_file
 
 from deas_vla import Critic
 from deas_vla.train import TrainConfig, prepare_data, train_critic
+from tests.fixtures.problems import countdown_rollouts, dual_discounted
 
 REPO = Path(__file__).parent.parent
 H = 8
