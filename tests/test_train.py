@@ -63,7 +63,9 @@ train_critic(cfg, countdown_rollouts(num_episodes=30, max_len=30))
 
 def _run(out: Path, steps: int, resume: bool, kill_after_checkpoint: bool = False) -> None:
     code = _SCRIPT.format(out=str(out), steps=steps, resume=resume, small=SMALL)
-    proc = subprocess.Popen([sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
+    )
     if kill_after_checkpoint:
         # killed right after the second checkpoint appears: mid-training, 80 steps before the end
         deadline = time.time() + 120
