@@ -1,0 +1,425 @@
+"""`deas-vla finetune`: weighted BC of real LeRobot Diffusion / ACT policies on datasets written by lerobot."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from deas_vla import DeasError
+
+pytest.importorskip("lerobot")
+
+FEATURES = {
+    "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
+    "observation.environment_state": {"dtype": "float32", "shape": (5,), "names": None},
+    "action": {"dtype": "float32", "shape": (2,), "names": None},
+    "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
+    "next.success": {"dtype": "bool", "shape": (1,), "names": None},
+    "next.done": {"dtype": "bool", "shape": (1,), "names": None},
+}
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def write_dataset(root: Path, lengths: list[int], succeed: list[bool], seed: int) -> Path:
+    """A LeRobot v3.0 folder written by lerobot's own writer (state, environment state, 2-D actions)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    rng = np.random.default_rng(seed)
+    ds = LeRobotDataset.create("deas/finetune", fps=10, features=FEATURES, root=root, use_videos=False)
+    for n, ok in zip(lengths, succeed, strict=True):
+        for t in range(n):
+            last = t == n - 1
+            ds.add_frame(
+                {
+                    "observation.state": rng.normal(size=3).astype(np.float32),
+                    "observation.environment_state": rng.normal(size=5).astype(np.float32),
+                    "action": rng.uniform(-1, 1, 2).astype(np.float32),
+                    "next.reward": np.array([float(last and ok)], np.float32),
+                    "next.success": np.array([last and ok]),
+                    "next.done": np.array([last]),
+                    "task": "lift",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def write_scores(dataset: Path, out: Path, adv: np.ndarray, *, success=True, critic_hash="fake") -> Path:
+    """A scores file as `deas-vla score` writes it, with a chosen advantage vector (``q = adv, v = 0``)."""
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.score import SCORES_VERSION, _write_parquet, dataset_fingerprint, score_table
+
+    r = load_rollouts(dataset, extra_keys=("index",))
+    index = r.extra["index"].astype(np.int64)
+    finite = np.nan_to_num(adv, nan=0.0, posinf=0.0)
+    columns, summary = score_table(r, index, finite, np.zeros_like(finite))
+    columns["advantage"] = adv
+    if success is None:
+        columns["success"] = None
+    elif success is False:
+        columns["success"] = np.zeros(len(adv), dtype=bool)
+        columns["weight_filtered"] = np.zeros(len(adv))
+    meta = {
+        "version": SCORES_VERSION,
+        "dataset": dataset_fingerprint(r, index),
+        "critic": {"path": "elsewhere", "weights_hash": critic_hash},
+        **summary,
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    _write_parquet(columns, out / "scores.parquet", meta)
+    return out
+
+
+def policy_config(folder: Path, kind: str) -> Path:
+    """A LeRobot config.json with its "type", from the config class, tiny dims."""
+    if kind == "diffusion":
+        from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+
+        cfg = DiffusionConfig(
+            n_obs_steps=2,
+            horizon=8,
+            n_action_steps=4,
+            drop_n_last_frames=3,
+            down_dims=(16, 32),
+            diffusion_step_embed_dim=16,
+            kernel_size=3,
+            n_groups=4,
+            num_train_timesteps=20,
+            num_inference_steps=4,
+            pretrained_backbone_weights=None,
+            device="cpu",
+        )
+    else:
+        from lerobot.policies.act.configuration_act import ACTConfig
+
+        cfg = ACTConfig(
+            chunk_size=5,
+            n_action_steps=5,
+            dim_model=16,
+            n_heads=2,
+            dim_feedforward=32,
+            n_encoder_layers=1,
+            n_decoder_layers=1,
+            n_vae_encoder_layers=1,
+            latent_dim=4,
+            pretrained_backbone_weights=None,
+            device="cpu",
+        )
+    folder.mkdir(parents=True, exist_ok=True)
+    cfg._save_pretrained(folder)
+    return folder / "config.json"
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("finetune")
+    rollouts = write_dataset(
+        tmp / "rollouts", [12, 14, 9, 16, 11, 13], [True, False, True, False, False, True], 0
+    )
+    experts = write_dataset(tmp / "experts", [10, 12, 11], [True, True, True], 1)
+    other = write_dataset(tmp / "other", [8, 9], [True, False], 2)
+    n = 12 + 14 + 9 + 16 + 11 + 13
+    adv = np.random.default_rng(3).normal(size=n)
+    scores = write_scores(rollouts, tmp / "scores", adv)
+    return {
+        "tmp": tmp,
+        "rollouts": rollouts,
+        "experts": experts,
+        "other": other,
+        "adv": adv,
+        "scores": scores,
+        "diffusion": policy_config(tmp / "cfg_diffusion", "diffusion"),
+        "act": policy_config(tmp / "cfg_act", "act"),
+    }
+
+
+def _cfg(data, **kw):
+    from deas_vla.finetune import FinetuneConfig
+
+    base = dict(
+        dataset=[str(data["rollouts"])], steps=2, batch_size=8, progress=False, log_every=1, device="cpu"
+    )
+    return FinetuneConfig(**{**base, **kw})
+
+
+def _load(path: Path):
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    cfg = json.loads((path / "config.json").read_text())
+    policy = get_policy_class(cfg["type"]).from_pretrained(str(path)).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(path))
+    return policy, pre, post
+
+
+def _obs(batch: int = 2, n_obs: int | None = None) -> dict:
+    g = torch.Generator().manual_seed(0)
+    return {
+        "observation.state": torch.randn(batch, 3, generator=g),
+        "observation.environment_state": torch.randn(batch, 5, generator=g),
+    }
+
+
+# ---- sampling ----------------------------------------------------------------------------------
+def test_frequencies_follow_the_weights_and_zero_weight_is_never_drawn():
+    from deas_vla.finetune import step_batch
+
+    w = np.array([0.0, 1.0, 2.0, 0.0, 4.0, 1.0, 0.0, 8.0])
+    cdf = torch.from_numpy(np.cumsum(w))
+    rows = torch.cat([step_batch(cdf, 256, seed=5, step=s) for s in range(200)])
+    counts = np.bincount(rows.numpy(), minlength=len(w))
+    assert counts[w == 0].tolist() == [0, 0, 0]
+    expected = w / w.sum() * len(rows)
+    assert np.abs(counts - expected)[w > 0].max() < 4 * np.sqrt(expected[w > 0]).max()  # within 4 sigma
+    # a pure function of (seed, step): what resume relies on
+    assert torch.equal(step_batch(cdf, 64, 5, 17), step_batch(cdf, 64, 5, 17))
+    assert not torch.equal(step_batch(cdf, 64, 5, 17), step_batch(cdf, 64, 5, 18))
+
+
+def test_act_weighted_sampling_never_loads_a_zero_weight_frame(data, monkeypatch):
+    """ACT from scratch on experts (weight 0) + rollouts (advantage-filtered): count every frame loaded."""
+    from deas_vla import finetune as ft
+
+    loaded = []
+    original = ft.FrameSource.__getitem__
+
+    def record(self, row):
+        loaded.append(int(row))
+        return original(self, row)
+
+    monkeypatch.setattr(ft.FrameSource, "__getitem__", record)
+    out = ft.finetune(
+        _cfg(
+            data,
+            dataset=[str(data["experts"]), str(data["rollouts"])],
+            policy_config=str(data["act"]),
+            scores=[str(data["scores"])],
+            mode="advantage-filtered",
+            expert_weight=0.0,
+            steps=25,
+            batch_size=16,
+            output=str(data["tmp"] / "act"),
+        )
+    )
+    n_experts = 10 + 12 + 11
+    adv = data["adv"]
+    positive = np.flatnonzero(adv >= np.sort(adv)[len(adv) - int(np.ceil(0.3 * len(adv)))]) + n_experts
+    counts = np.bincount(loaded, minlength=n_experts + len(adv))
+    assert len(loaded) == 25 * 16
+    assert counts[:n_experts].sum() == 0  # experts: weight 0
+    zero = np.setdiff1d(np.arange(n_experts, n_experts + len(adv)), positive)
+    assert counts[zero].sum() == 0  # rollouts outside the top 30%
+    assert (counts[positive] > 0).sum() >= 0.8 * len(positive)
+    stats = json.loads((out / "weights.json").read_text())["stats"]
+    assert stats["ess"] == pytest.approx(len(positive)) and stats["zero_fraction"] > 0.5
+    policy, pre, post = _load(out)
+    with torch.no_grad():
+        action = post(policy.select_action(pre(_obs())))
+    assert action.shape == (2, 2) and torch.isfinite(action).all()
+    scalars = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert {"loss", "weights/ess", "batch/ess_fraction", "weights/mean", "frames_per_s"} <= set(scalars[-1])
+
+
+# ---- from scratch, then fine-tuned from the checkpoint -----------------------------------------------
+def test_diffusion_from_scratch_then_awr_finetune_reloads_and_predicts(data):
+    from safetensors.torch import load_file
+
+    from deas_vla import Critic, ValueGuidedSampler
+    from deas_vla.finetune import finetune
+    from deas_vla.score import ScoreConfig, score_dataset
+    from deas_vla.train import TrainConfig, train_critic
+
+    tmp = data["tmp"]
+    base = finetune(_cfg(data, policy_config=str(data["diffusion"]), steps=3, output=str(tmp / "base")))
+    # a real critic and its scores
+    train_critic(
+        TrainConfig(
+            dataset=str(data["rollouts"]),
+            output=str(tmp / "critic"),
+            horizon=3,
+            steps=10,
+            batch_size=8,
+            q_hidden=(16,),
+            v_hidden=(16,),
+            num_bins=11,
+            val_fraction=0.0,
+            progress=False,
+        )
+    )
+    score_dataset(
+        ScoreConfig(
+            dataset=str(data["rollouts"]),
+            critic=str(tmp / "critic"),
+            output=str(tmp / "real"),
+            progress=False,
+        )
+    )
+    out = finetune(
+        _cfg(
+            data,
+            dataset=[str(data["experts"]), str(data["rollouts"])],
+            policy=str(base),
+            scores=[str(tmp / "real")],
+            critic=str(tmp / "critic"),
+            mode="awr",
+            steps=3,
+            output=str(tmp / "awr"),
+        )
+    )
+    before, after = load_file(str(base / "model.safetensors")), load_file(str(out / "model.safetensors"))
+    assert before.keys() == after.keys() and any(not torch.equal(before[k], after[k]) for k in before)
+    # the base checkpoint's normalisation stats travel with the fine-tuned policy
+    stats = [p.name for p in out.glob("policy_preprocessor_step_*normalizer*.safetensors")]
+    assert stats and load_file(str(out / stats[0])).keys() == load_file(str(base / stats[0])).keys()
+    policy, pre, post = _load(out)
+    torch.manual_seed(0)
+    with torch.no_grad():
+        action = post(policy.select_action(pre(_obs())))
+    assert action.shape == (2, 2) and torch.isfinite(action).all()
+    sampler = ValueGuidedSampler(
+        policy, Critic.from_pretrained(tmp / "critic"), n=3, preprocessor=pre, postprocessor=post
+    )
+    sampler.reset()
+    assert sampler.select_action(_obs(1)).shape[-1] == 2
+    saved = json.loads((out / "finetune_config.json").read_text())
+    assert saved["mode"] == "awr" and saved["policy"] == str(base)
+
+
+def test_resume_is_bit_identical_on_cpu(data, monkeypatch):
+    from safetensors.torch import load_file
+
+    from deas_vla import finetune as ft
+
+    tmp = data["tmp"]
+    kw = dict(
+        dataset=[str(data["experts"]), str(data["rollouts"])],
+        policy_config=str(data["diffusion"]),
+        scores=[str(data["scores"])],
+        mode="awr",
+        steps=6,
+        save_every=3,
+    )
+    whole = ft.finetune(_cfg(data, **kw, output=str(tmp / "whole")))
+    original = ft._save
+
+    def killed_after_step_3(core, optimizer, scheduler, step, root):
+        path = original(core, optimizer, scheduler, step, root)
+        if step == 3:
+            raise KeyboardInterrupt
+        return path
+
+    monkeypatch.setattr(ft, "_save", killed_after_step_3)
+    with pytest.raises(KeyboardInterrupt):
+        ft.finetune(_cfg(data, **kw, output=str(tmp / "cut")))
+    monkeypatch.setattr(ft, "_save", original)
+    assert not (tmp / "cut" / "model.safetensors").exists()
+    with pytest.raises(DeasError, match="pass --resume"):
+        ft.finetune(_cfg(data, **kw, output=str(tmp / "cut")))
+    resumed = ft.finetune(_cfg(data, **kw, output=str(tmp / "cut"), resume=True))
+    a, b = load_file(str(whole / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+# ---- bad input ----------------------------------------------------------------------------------
+def test_scores_of_another_dataset_or_critic_are_refused_naming_both(data):
+    from deas_vla.finetune import finetune
+
+    tmp = data["tmp"]
+    other = write_scores(data["other"], tmp / "other_scores", np.zeros(17))
+    cfg = _cfg(data, policy_config=str(data["diffusion"]), scores=[str(other)], output=str(tmp / "x1"))
+    with pytest.raises(DeasError, match="belongs to another dataset") as err:
+        finetune(cfg)
+    assert str(data["other"]) in str(err.value) and str(data["rollouts"]) in str(err.value)
+    if (tmp / "critic").is_dir():  # written by the fine-tuning test above
+        cfg = _cfg(
+            data,
+            policy_config=str(data["diffusion"]),
+            scores=[str(data["scores"])],
+            critic=str(tmp / "critic"),
+            output=str(tmp / "x2"),
+        )
+        with pytest.raises(DeasError, match="was written by the critic elsewhere, not by --critic"):
+            finetune(cfg)
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [
+        ("nan", "NaN/inf"),
+        ("inf", "NaN/inf"),
+        ("all_zero", "every frame has weight 0"),
+        ("no_success", "--mode filtered needs success labels"),
+        ("loss_weighting", "takes no reduction='none'"),
+    ],
+)
+def test_bad_weights_are_one_clear_error(data, case, message):
+    from deas_vla.finetune import finetune
+
+    tmp = data["tmp"]
+    adv = data["adv"].copy()
+    mode, weighting, success = "awr", "sample", True
+    if case == "nan":
+        adv[5] = np.nan
+    elif case == "inf":
+        adv[7] = np.inf
+    elif case == "all_zero":
+        mode, success = "filtered", False
+    elif case == "no_success":
+        mode, success = "filtered", None
+    elif case == "loss_weighting":
+        weighting = "loss"
+    scores = write_scores(data["rollouts"], tmp / f"scores_{case}", adv, success=success)
+    cfg = _cfg(
+        data,
+        policy_config=str(data["diffusion"]),
+        scores=[str(scores)],
+        mode=mode,
+        weighting=weighting,
+        output=str(tmp / f"bad_{case}"),
+    )
+    with pytest.raises(DeasError, match=message):
+        finetune(cfg)
+    assert not (tmp / f"bad_{case}" / "model.safetensors").exists()
+
+
+def test_bad_flags_and_policies_give_one_error_line(data, capsys):
+    from deas_vla.cli import main
+
+    tmp = data["tmp"]
+    (tmp / "not_a_policy").mkdir(exist_ok=True)
+    (tmp / "typeless").mkdir(exist_ok=True)
+    (tmp / "typeless" / "config.json").write_text(json.dumps({"horizon": 8}))
+    base = ["finetune", "--dataset", str(data["rollouts"]), "--no-progress", "--output", str(tmp / "flags")]
+    cases = [
+        (["--policy", str(tmp / "not_a_policy")], "no LeRobot config.json"),
+        (["--policy-config", str(tmp / "typeless" / "config.json")], 'no "type" field'),
+        (["--policy-config", str(data["diffusion"]), "--beta", "0"], "--beta must be > 0"),
+        (["--policy-config", str(data["diffusion"]), "--beta", "-1"], "--beta must be > 0"),
+        (
+            ["--policy-config", str(data["diffusion"]), "--positive-fraction", "0"],
+            "--positive-fraction must be in (0, 1]",
+        ),
+        (
+            ["--policy-config", str(data["diffusion"]), "--positive-fraction", "2"],
+            "--positive-fraction must be in (0, 1]",
+        ),
+        ([], "exactly one of --policy"),
+    ]
+    for flags, message in cases:
+        capsys.readouterr()
+        assert main([*base, *flags]) == 2, flags
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err and err[-1].startswith("error: ") and message in err[-1], (flags, err)
+    assert not (tmp / "flags" / "model.safetensors").exists()
