@@ -144,6 +144,8 @@ def write_report(
             out / "value_traces.png",
             f"{title}: V(s_t), base-policy evaluation episodes",
         )
+    elif (out / "value_traces.png").is_file():  # an earlier run's plot would not match this report
+        (out / "value_traces.png").unlink()
     comp = comparisons(results)
     v_auroc = value_auroc_by_step(traces, trace_successes)
     record = {

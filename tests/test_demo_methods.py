@@ -246,6 +246,7 @@ def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
     rec = json.loads((run / "results.json").read_text())
     assert [(r["method"], r["inference_cost"]) for r in rec["results"]] == [("base", 1), ("qc", 3)]
     assert "qc" in rec["paired_vs_base"] and "value_plot" not in out["paths"]  # V traces need the DEAS critic
+    assert not (run / "value_traces.png").exists()
     lines = out["table"].splitlines()
     assert lines[1].split()[-2:] == ["len", "cost"] and lines[-1].endswith("3x")
     assert "QC critic" in (run / "report.md").read_text()
