@@ -265,3 +265,51 @@ def load_latest(
 
 def is_disk_full(exc: BaseException) -> bool:
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def check_resume(
+    out: Path,
+    config_file: str,
+    resume: bool,
+    now: dict[str, Any],
+    resumable: set[str],
+    path_fields: tuple[str, ...] = (),
+) -> None:
+    """Refuse a fresh run over checkpoints, a ``--resume`` with nothing to resume, or one with changed settings.
+
+    ``now`` is the run's config as a dict, compared with ``out/config_file`` except for the
+    ``resumable`` fields; ``path_fields`` (a path or a list of paths) are compared resolved, so
+    ``./data`` and ``data/`` are the same dataset.
+    """
+    saved_path = out / config_file
+    if not resume:
+        if checkpoints_newest_first(out / "checkpoints"):
+            raise DeasError(
+                f"{out}: already holds checkpoints; pass --resume to continue or choose another --output"
+            )
+        return
+    if not saved_path.is_file():
+        raise DeasError(f"{out}: nothing to resume (no {config_file}); drop --resume to start a new run")
+    try:
+        saved = json.loads(saved_path.read_text())
+        if not isinstance(saved, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise DeasError(
+            f"{saved_path}: unreadable ({exc}); cannot check that --resume uses the same settings"
+        ) from exc
+
+    def comparable(d: dict[str, Any]) -> dict[str, Any]:
+        out_ = {k: v for k, v in d.items() if k not in resumable}
+        for k in path_fields:
+            v = out_.get(k)
+            if isinstance(v, str) and v:
+                out_[k] = str(Path(v).resolve())
+            elif isinstance(v, list):
+                out_[k] = [str(Path(x).resolve()) if isinstance(x, str) and x else x for x in v]
+        return out_
+
+    a, b = comparable(now), comparable(saved)
+    diff = sorted(k for k in a if b.get(k) != a[k])
+    if diff:
+        raise DeasError(f"{saved_path}: --resume with changed settings {diff}; resume with the same settings")

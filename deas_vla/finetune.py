@@ -51,7 +51,7 @@ import torch
 
 from deas_vla.checkpoint import (
     atomic_write_json,
-    checkpoints_newest_first,
+    check_resume,
     json_dumps,
     load_checkpoint,
     load_latest,
@@ -75,6 +75,8 @@ WEIGHTINGS = ("sample", "loss")
 CONFIG_FILE = "finetune_config.json"
 WEIGHTS_FILE = "weights.json"
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "save_every", "log_every", "output", "num_workers"}
+# fields holding paths: compared resolved on --resume
+_PATH_FIELDS = ("policy", "policy_config", "dataset", "scores", "critic")
 
 
 @dataclass
@@ -481,31 +483,6 @@ def _scheduler_state(scheduler: Any) -> dict[str, Any] | None:
     return {k: v for k, v in scheduler.state_dict().items() if k != "lr_lambdas"}
 
 
-def _check_resume(cfg: FinetuneConfig, out: Path) -> None:
-    saved_path = out / CONFIG_FILE
-    has_ckpt = bool(checkpoints_newest_first(out / "checkpoints"))
-    if not cfg.resume:
-        if has_ckpt:
-            raise DeasError(
-                f"{out}: already holds checkpoints; pass --resume to continue or choose another --output"
-            )
-        return
-    if not saved_path.is_file():
-        raise DeasError(f"{out}: nothing to resume (no {CONFIG_FILE}); drop --resume to start a new run")
-    try:
-        saved = json.loads(saved_path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DeasError(f"{saved_path}: unreadable ({exc})") from exc
-
-    def comparable(d: dict) -> dict:
-        return {k: v for k, v in d.items() if k not in _RESUMABLE_CHANGES}
-
-    now, before = comparable(to_dict(cfg)), comparable(saved)
-    diff = sorted(k for k in now if before.get(k) != now[k])
-    if diff:
-        raise DeasError(f"{saved_path}: --resume with changed settings {diff}; resume with the same settings")
-
-
 def _save_final(policy: Any, pre: Any, post: Any, out: Path) -> None:
     """LeRobot's ``save_pretrained`` files, written into a temporary folder and renamed into ``out``."""
     tmp = Path(tempfile.mkdtemp(dir=out, prefix=".tmp-final-"))
@@ -544,7 +521,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
     accelerator = Accelerator(cpu=cfg.device == "cpu")
     device = accelerator.device
     log = accelerator.print
-    _check_resume(cfg, out)
+    check_resume(out, CONFIG_FILE, cfg.resume, to_dict(cfg), _RESUMABLE_CHANGES, _PATH_FIELDS)
 
     # the policy needs only the datasets' metadata; the datasets are then opened with its delta_timestamps
     metas = open_metas(cfg)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import fcntl
-import json
 import math
 import os
 import tempfile
@@ -30,7 +29,7 @@ import torch
 
 from deas_vla.checkpoint import (
     atomic_write_json,
-    checkpoints_newest_first,
+    check_resume,
     json_dumps,
     load_checkpoint,
     load_latest,
@@ -307,39 +306,6 @@ def _writable_output(out: Path) -> None:
         raise DeasError(f"--output {out}: not writable ({exc.strerror or exc})") from exc
 
 
-def _comparable(d: dict[str, Any]) -> dict[str, Any]:
-    out = {k: v for k, v in d.items() if k not in _RESUMABLE_CHANGES}
-    for k in _PATH_FIELDS:
-        if out.get(k):
-            out[k] = str(Path(out[k]).resolve())
-    return out
-
-
-def _check_resume(cfg: TrainConfig, out: Path) -> None:
-    saved_path = out / "train_config.json"
-    has_ckpt = bool(checkpoints_newest_first(out / "checkpoints"))
-    if not cfg.resume:
-        if has_ckpt:
-            raise DeasError(
-                f"{out}: already holds checkpoints; pass --resume to continue or choose another --output"
-            )
-        return
-    if not saved_path.is_file():
-        raise DeasError(f"{out}: nothing to resume (no train_config.json); drop --resume to start a new run")
-    try:
-        saved = json.loads(saved_path.read_text())
-        if not isinstance(saved, dict):
-            raise ValueError("not a JSON object")
-    except (OSError, UnicodeDecodeError, ValueError) as exc:
-        raise DeasError(
-            f"{saved_path}: unreadable ({exc}); cannot check that --resume uses the same settings"
-        ) from exc
-    now, before = _comparable(cfg.to_dict()), _comparable(saved)
-    diff = sorted(k for k in now if before.get(k) != now[k])
-    if diff:
-        raise DeasError(f"{saved_path}: --resume with changed settings {diff}; resume with the same settings")
-
-
 # ---- the loop -----------------------------------------------------------------------------------
 def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
     """Train a DEAS critic as configured; returns the folder holding ``config.json`` + ``model.safetensors``.
@@ -367,7 +333,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
 
     log = accelerator.print
     ckpt_root = out / "checkpoints"
-    _check_resume(cfg, out)
+    check_resume(out, "train_config.json", cfg.resume, cfg.to_dict(), _RESUMABLE_CHANGES, _PATH_FIELDS)
     if accelerator.is_main_process:
         for p in sweep_temporaries(out, ckpt_root):
             log(f"deas-vla: removed {p}, left by an interrupted write")
