@@ -351,39 +351,15 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
             "use --reward success-cost (default) or gamma1 == gamma2"
         )
 
-    critic_cfg = CriticConfig(
-        embedding_dim=data.train.embedding.shape[1],
-        state_dim=data.train.state.shape[1],
-        action_dim=data.train.action.shape[1],
-        horizon=cfg.horizon,
-        q_hidden=cfg.q_hidden,
-        v_hidden=cfg.v_hidden,
-        num_q=cfg.num_q,
-        num_bins=cfg.num_bins,
-        v_min=data.support[0],
-        v_max=data.support[1],
-        sigma_ratio=cfg.sigma_ratio,
-        embedding_fingerprint=data.fingerprint,
-        state_key=cfg.state_key,
-        action_key=cfg.action_key,
-        metadata={
-            "gamma1": cfg.gamma1,
-            "gamma2": cfg.gamma2,
-            "expectile": cfg.expectile,
-            "reward": data.labels.mode,
-            "reward_note": data.labels.note,
-            "dataset": str(cfg.dataset),
-            **{
-                f"{group}_parts": parts
-                for group in ("action", "state")
-                if rollouts_from_disk and (parts := cfg.modality_parts(group))
-            },
+    metadata = {
+        "expectile": cfg.expectile,
+        **{
+            f"{group}_parts": parts
+            for group in ("action", "state")
+            if rollouts_from_disk and (parts := cfg.modality_parts(group))
         },
-    )
-    torch.manual_seed(cfg.seed)
-    critic = Critic(critic_cfg)
-    for name, (mean, std) in data.stats.items():
-        critic.set_normalization(name, mean, std)
+    }
+    critic = new_critic(cfg, data, metadata)
     learner = Learner(critic, cfg.expectile)
     optimizer = torch.optim.AdamW(
         [p for p in learner.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
@@ -470,6 +446,40 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
             writer.close()
     accelerator.wait_for_everyone()
     return out
+
+
+def new_critic(cfg: TrainConfig, data: PreparedData, metadata: dict[str, Any]) -> Critic:
+    """A freshly initialised critic (seeded by ``cfg.seed``) sized for ``data``, holding its
+    normalisation statistics, support and what it was trained on (``metadata`` adds to that)."""
+    config = CriticConfig(
+        embedding_dim=data.train.embedding.shape[1],
+        state_dim=data.train.state.shape[1],
+        action_dim=data.train.action.shape[1],
+        horizon=cfg.horizon,
+        q_hidden=cfg.q_hidden,
+        v_hidden=cfg.v_hidden,
+        num_q=cfg.num_q,
+        num_bins=cfg.num_bins,
+        v_min=data.support[0],
+        v_max=data.support[1],
+        sigma_ratio=cfg.sigma_ratio,
+        embedding_fingerprint=data.fingerprint,
+        state_key=cfg.state_key,
+        action_key=cfg.action_key,
+        metadata={
+            "gamma1": cfg.gamma1,
+            "gamma2": cfg.gamma2,
+            "reward": data.labels.mode,
+            "reward_note": data.labels.note,
+            "dataset": str(cfg.dataset),
+            **metadata,
+        },
+    )
+    torch.manual_seed(cfg.seed)
+    critic = Critic(config)
+    for name, (mean, std) in data.stats.items():
+        critic.set_normalization(name, mean, std)
+    return critic
 
 
 def _heldout(critic: Critic, data: PreparedData) -> dict[str, Any]:

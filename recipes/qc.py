@@ -38,7 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from deas_vla.critic import Critic, CriticConfig, EnsembleMLP
+from deas_vla.critic import Critic, EnsembleMLP
 from deas_vla.data.chunks import ChunkBatch
 from deas_vla.errors import DeasError
 from deas_vla.losses import bellman_target, q_loss, soft_cross_entropy
@@ -178,7 +178,7 @@ def train_qc_critic(cfg: Any, sample: ChunkSampler, samples: int = 8, policy_nam
 
     from deas_vla.checkpoint import atomic_write_json
     from deas_vla.diagnostics import heldout_diagnostics
-    from deas_vla.train import prepare_data
+    from deas_vla.train import new_critic, prepare_data
 
     if samples < 1:
         raise DeasError(f"QC needs >= 1 policy chunk per state, got {samples}")
@@ -210,35 +210,7 @@ def train_qc_critic(cfg: Any, sample: ChunkSampler, samples: int = 8, policy_nam
     position = torch.full((rollouts.num_frames,), -1, dtype=torch.int64)
     position[torch.from_numpy(frames)] = torch.arange(len(frames))
 
-    critic_cfg = CriticConfig(
-        embedding_dim=data.train.embedding.shape[1],
-        state_dim=data.train.state.shape[1],
-        action_dim=data.train.action.shape[1],
-        horizon=cfg.horizon,
-        q_hidden=cfg.q_hidden,
-        v_hidden=cfg.v_hidden,
-        num_q=cfg.num_q,
-        num_bins=cfg.num_bins,
-        v_min=data.support[0],
-        v_max=data.support[1],
-        sigma_ratio=cfg.sigma_ratio,
-        embedding_fingerprint=data.fingerprint,
-        state_key=cfg.state_key,
-        action_key=cfg.action_key,
-        metadata={
-            "objective": "qc",
-            "qc_policy_chunks": samples,
-            "gamma1": cfg.gamma1,
-            "gamma2": cfg.gamma2,
-            "reward": data.labels.mode,
-            "reward_note": data.labels.note,
-            "dataset": str(cfg.dataset),
-        },
-    )
-    torch.manual_seed(cfg.seed)
-    critic = Critic(critic_cfg)
-    for name, (mean, std) in data.stats.items():
-        critic.set_normalization(name, mean, std)
+    critic = new_critic(cfg, data, {"objective": "qc", "qc_policy_chunks": samples})
     learner = QCLearner(critic)
     optimizer = torch.optim.AdamW(
         [p for p in learner.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
