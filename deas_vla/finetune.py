@@ -52,7 +52,6 @@ import torch
 from deas_vla.checkpoint import (
     atomic_write_json,
     check_resume,
-    json_dumps,
     load_checkpoint,
     load_latest,
     optimizer_from_tensors,
@@ -62,6 +61,7 @@ from deas_vla.checkpoint import (
 )
 from deas_vla.config import Command, option, save_config, to_dict
 from deas_vla.errors import DeasError, require
+from deas_vla.scalars import ScalarLog
 from deas_vla.weights import (
     DEFAULT_MAX_WEIGHT,
     MODES,
@@ -596,8 +596,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
     policy, optimizer = accelerator.prepare(policy, optimizer)
     core = accelerator.unwrap_model(policy)
     camera_keys = {k for ds in datasets for k in ds.meta.camera_keys}
-    writer = _summary_writer(out / "tensorboard") if accelerator.is_main_process else None
-    metrics_path = out / "metrics.jsonl"
+    scalars_log = ScalarLog(out) if accelerator.is_main_process else None
     bar = tqdm(
         total=cfg.steps,
         initial=step,
@@ -657,7 +656,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
             t0, n_frames, window_loss, window_ess, window_w = now, 0, [], [], []
             bar.set_postfix(loss=f"{scalars['loss']:.4f}")
             if accelerator.is_main_process:
-                _log_scalars(writer, metrics_path, step, scalars)
+                scalars_log.log(step, scalars)
         if step % cfg.save_every == 0 or step == cfg.steps:
             if accelerator.is_main_process:
                 _save(core, optimizer, scheduler, step, ckpt_root)
@@ -671,8 +670,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
                 f"{out}: cannot write the fine-tuned policy ({exc.strerror or exc}); the checkpoints in "
                 f"{ckpt_root} are intact: free space and rerun with --resume"
             ) from exc
-        if writer is not None:
-            writer.close()
+        scalars_log.close()
     accelerator.wait_for_everyone()
     return out
 
@@ -724,22 +722,6 @@ def _restore(ckpt: Path, policy: Any, optimizer: Any, scheduler: Any) -> tuple[d
     except (RuntimeError, KeyError, ValueError, TypeError, IndexError) as exc:
         raise DeasError(f"{ckpt}: does not fit this run ({type(exc).__name__}: {exc})") from exc
     return tensors, state
-
-
-def _summary_writer(path: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard not installed: metrics.jsonl still has everything
-        return None
-    return SummaryWriter(str(path))
-
-
-def _log_scalars(writer: Any, path: Path, step: int, scalars: dict[str, float]) -> None:
-    if writer is not None:
-        for k, v in scalars.items():
-            writer.add_scalar(k, v, step)
-    with open(path, "a") as f:
-        f.write(json_dumps({"step": step, **scalars}) + "\n")
 
 
 # ---- CLI ----------------------------------------------------------------------------------------

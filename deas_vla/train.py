@@ -30,7 +30,6 @@ import torch
 from deas_vla.checkpoint import (
     atomic_write_json,
     check_resume,
-    json_dumps,
     load_checkpoint,
     load_latest,
     optimizer_from_tensors,
@@ -47,6 +46,7 @@ from deas_vla.data.rewards import REWARD_MODES, TERMINAL_RULES, Labels, label_re
 from deas_vla.diagnostics import flat_scalars, heldout_diagnostics, plot_diagnostics, summary_line
 from deas_vla.errors import DeasError
 from deas_vla.objective import Learner
+from deas_vla.scalars import ScalarLog
 from deas_vla.support import SUPPORT_TYPES, data_centric_support, return_factor, universal_support
 
 # |values| the HL-Gauss support may reach: bin widths, sigma and erf arguments stay in float32 range
@@ -380,7 +380,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
 
     learner, optimizer = accelerator.prepare(learner, optimizer)
     device = accelerator.device
-    writer = _summary_writer(out / "tensorboard") if accelerator.is_main_process else None
+    scalars_log = ScalarLog(out) if accelerator.is_main_process else None
     core: Learner = accelerator.unwrap_model(learner)
     params = [p for p in core.parameters()]
     bar = tqdm(
@@ -391,7 +391,6 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         dynamic_ncols=True,
     )
     t0, n_samples = time.perf_counter(), 0
-    metrics_path = out / "metrics.jsonl"
     # the first step whose loss is not finite, kept on the device (no host sync per step)
     first_bad = torch.full((), -1, dtype=torch.long, device=device)
     while step < cfg.steps:
@@ -417,15 +416,15 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
             t0, n_samples = now, 0
             bar.set_postfix(q=f"{scalars['loss/q']:.3f}", v=f"{scalars['loss/v']:.3f}")
             if accelerator.is_main_process:
-                _log_scalars(writer, metrics_path, step, scalars)
+                scalars_log.log(step, scalars)
         if accelerator.is_main_process and evaluating and step != cfg.steps:
-            _log_scalars(writer, metrics_path, step, flat_scalars(_heldout(core.critic, data)))
+            scalars_log.log(step, flat_scalars(_heldout(core.critic, data)))
         if saving:
             last_ckpt = _save(accelerator, core, optimizer, generator, step, ckpt_root, last_ckpt)
     bar.close()
     if accelerator.is_main_process:
         ev = _heldout(core.critic, data)
-        _log_scalars(writer, metrics_path, step, flat_scalars(ev))
+        scalars_log.log(step, flat_scalars(ev))
         public = {k: v for k, v in ev.items() if not k.startswith("_")}
         public["support"] = list(data.support)
         public["reward"] = data.labels.note
@@ -442,8 +441,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
             ) from exc
         plot = plot_diagnostics(ev, out / "diagnostics.png")
         log(summary_line(public, plot))
-        if writer is not None:
-            writer.close()
+        scalars_log.close()
     accelerator.wait_for_everyone()
     return out
 
@@ -572,22 +570,6 @@ def _save(
             f"{root}: cannot write the checkpoint of step {step} ({exc.strerror or exc}); {kept}: "
             "free space and rerun with --resume"
         ) from exc
-
-
-def _summary_writer(path: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:  # tensorboard not installed: metrics.jsonl still has everything
-        return None
-    return SummaryWriter(str(path))
-
-
-def _log_scalars(writer, path: Path, step: int, scalars: dict[str, float]) -> None:
-    if writer is not None:
-        for k, v in scalars.items():
-            writer.add_scalar(k, v, step)
-    with open(path, "a") as f:
-        f.write(json_dumps({"step": step, **scalars}) + "\n")
 
 
 # ---- CLI ----------------------------------------------------------------------------------------
