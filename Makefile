@@ -12,7 +12,7 @@ PYTEST_ARGS ?=
 
 .PHONY: setup demo test test-full test-core lint bench clean
 
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml lerobot_policy_deas/pyproject.toml
 	@test -n "$(PY312)" || { echo "error: Python 3.12 not found (lerobot 0.6.1 needs it). Install it with"; \
 		echo "  pyenv install 3.12 && pyenv local 3.12      (or on Debian/Ubuntu: sudo apt-get install python3.12 python3.12-venv)"; \
 		echo "then rerun, or set PY312=/path/to/python3.12"; exit 2; }
