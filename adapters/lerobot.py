@@ -90,7 +90,11 @@ class LeRobotAdapter(PolicyAdapter):
             getattr(cfg, "chunk_size", None) or getattr(cfg, "horizon", None) or cfg.n_action_steps
         )
         self.default_execute_steps = int(getattr(cfg, "n_action_steps", None) or self.chunk_size)
-        self.device = _device_of(policy)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the policy's weights are now (read on each call, so ``policy.to(...)`` later is followed)."""
+        return _device_of(self.policy)
 
     @property
     def name(self) -> str:
