@@ -482,3 +482,143 @@ def test_malformed_meta_json_is_one_error_naming_file_and_field(state_cache, edi
     assert message.startswith(f"{path}: ") and expected in message
     state = encoder_from_spec("state:observation.environment_state", dataset=root)
     assert expected in _error(write_embedding_cache, root, state, cache, resume=True, progress=False)
+
+
+# ---- several processes: accelerate launch, --num-shards / --shard-index (issue 11) ---------------
+ACCELERATE = Path(__import__("sys").executable).with_name("accelerate")
+
+
+def _cache_bytes(cache: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(cache.iterdir())}
+
+
+def _embed_argv(root: Path, encoder: str, out: Path, *flags: str) -> list[str]:
+    return [
+        "embed",
+        "--dataset",
+        str(root),
+        "--encoder",
+        str(encoder),
+        "--output",
+        str(out),
+        "--shard-frames",
+        "4",  # episodes of 4, 5 and 6 frames: 3 shards
+        "--batch-size",
+        "3",
+        "--device",
+        "cpu",
+        *flags,
+    ]
+
+
+def _launch_two(*argv: str) -> str:
+    """``accelerate launch`` of ``deas-vla <argv>`` on 2 CPU processes (torchrun path, as in test_multiprocess)."""
+    import os
+    import socket
+    import subprocess
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    cmd = [str(ACCELERATE), "launch", "--multi_gpu", "--num_processes", "2", "--num_machines", "1"]
+    cmd += ["--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", str(port)]
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "ACCELERATE_USE_CPU": "1"}
+    proc = subprocess.run(
+        [*cmd, "-m", "deas_vla.cli", *argv], env=env, capture_output=True, text=True, timeout=300
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return proc.stdout + proc.stderr
+
+
+@pytest.fixture(scope="module")
+def one_process_cache(video_dataset, tiny_vlm, tmp_path_factory) -> Path:  # noqa: F811
+    out = tmp_path_factory.mktemp("one") / "cache"
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # what each launched process runs with (OMP_NUM_THREADS=1)
+    try:
+        assert main(_embed_argv(video_dataset[0], tiny_vlm, out)) == 0
+    finally:
+        torch.set_num_threads(threads)
+    return out
+
+
+@pytest.mark.slow
+def test_two_launched_processes_write_the_one_process_cache_and_resume_any_count(
+    video_dataset,  # noqa: F811
+    tiny_vlm,  # noqa: F811
+    one_process_cache,
+    tmp_path,
+) -> None:
+    if not ACCELERATE.exists():
+        pytest.skip("the accelerate launcher is not installed beside this Python")
+    root, _ = video_dataset
+    out = tmp_path / "two"
+    log = _launch_two(*_embed_argv(root, tiny_vlm, out))
+    assert "embed [process 0 of 2]" in log and "embed [process 1 of 2]" in log
+    assert _cache_bytes(out) == _cache_bytes(one_process_cache)  # meta, index and embeddings, bit for bit
+
+    # A 3-process run killed with only process 1's shard written and process 0 cut mid-write,
+    # resumed by 2 launched processes: the shards are redistributed, the kept one is not redone.
+    killed = tmp_path / "killed"
+    assert main(_embed_argv(root, tiny_vlm, killed, "--num-shards", "3", "--shard-index", "1")) == 0
+    (killed / "shards" / ".shard-00000.safetensors.tmp-99999").write_bytes(b"half a shard")
+    log = _launch_two(*_embed_argv(root, tiny_vlm, killed, "--resume"))
+    assert "resuming a cache started by 3 process(es) with 2: 1 of 3 shards are kept" in log
+    assert _cache_bytes(killed) == _cache_bytes(one_process_cache)
+    # process 0 of 2 computed shards 0 and 2 (4 + 6 frames); process 1's shard 1 was kept, not redone
+    assert "embed 0/2:   0%|          | 0/10" in log and "embed 1/2:   0%" not in log
+
+
+def test_num_shards_split_join_and_refusals(
+    video_dataset,  # noqa: F811
+    tiny_vlm,  # noqa: F811
+    one_process_cache,
+    tmp_path,
+    capsys,
+) -> None:
+    root, _ = video_dataset
+    out = tmp_path / "cache"
+    # process 1 of 2 (a SLURM array task) arrives first: shard 1 only, the cache stays unfinished
+    assert main(_embed_argv(root, tiny_vlm, out, "--num-shards", "2", "--shard-index", "1")) == 0
+    log = capsys.readouterr().out
+    assert "embed [process 1 of 2]: this process's shards are written; 2 of 3 shards are still" in log
+    assert sorted(p.name for p in (out / "shards").iterdir()) == ["shard-00001.safetensors"]
+    # process 1 again without --resume: its own shard exists, so this is a rerun, not a sibling
+    assert main(_embed_argv(root, tiny_vlm, out, "--num-shards", "2", "--shard-index", "1")) == 2
+    assert "pass --resume to continue it" in capsys.readouterr().err
+    # another encoder joining is refused as in one process
+    state = encoder_from_spec("state:observation.environment_state", dataset=root)
+    with pytest.raises(DeasError, match="refusing to mix embeddings"):
+        write_embedding_cache(root, state, out, shard_frames=4, num_shards=2, shard_index=0, progress=False)
+    # process 0 arrives later without --resume: it joins its siblings' cache, writes shards 0 and 2
+    # and, being the last, joins every shard: the one-process cache, bit for bit
+    assert main(_embed_argv(root, tiny_vlm, out, "--num-shards", "2", "--shard-index", "0")) == 0
+    assert "joining the unfinished cache its sibling processes started (1 of 3" in capsys.readouterr().out
+    assert _cache_bytes(out) == _cache_bytes(one_process_cache)
+
+    # more processes than shards, half-given or contradicting flags: one error line, nothing written
+    bad = tmp_path / "bad"
+    for flags, message in (
+        (("--num-shards", "4", "--shard-index", "0"), "4 processes but"),
+        (("--num-shards", "2"), "--num-shards and --shard-index go together"),
+        (("--num-shards", "2", "--shard-index", "2"), "--shard-index must be in 0..1"),
+    ):
+        assert main(_embed_argv(root, tiny_vlm, bad, *flags)) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+    assert "makes only 3 shard(s) of whole episodes at --shard-frames 4" in _error(
+        write_embedding_cache, root, state, bad, shard_frames=4, num_shards=4, shard_index=3
+    )
+    assert not bad.exists()
+
+
+def test_launcher_rank_is_the_split_and_flags_must_agree(monkeypatch) -> None:
+    from deas_vla.embeddings.cache import resolve_split
+
+    assert resolve_split(None, None) == (1, 0)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    assert resolve_split(None, None) == (2, 1)
+    assert resolve_split(2, 1) == (2, 1)
+    with pytest.raises(DeasError, match="this is process 1 of 2 of a launcher"):
+        resolve_split(4, 0)

@@ -18,6 +18,12 @@ instructions when it reads them, and each camera's video files, whole, or image 
 with another encoder into it, or reading it for another dataset or for changed observations, is
 refused. No NaN/inf is ever written, and the values are checked again, shard by shard, on load.
 
+Several processes (``accelerate launch`` / ``torchrun``, or ``--num-shards K --shard-index i`` for
+SLURM array tasks): process ``i`` of ``K`` writes the shards ``j`` with ``j % K == i``, with no
+communication between processes; ``meta.json`` and the index are created once under a ``flock``
+on ``.embed.lock``, and the last process to finish joins the shards, so the cache is byte-identical
+to a one-process cache. ``--resume`` continues an unfinished cache with any process count.
+
 :func:`load_embedding_cache` memory-maps ``embeddings.safetensors`` (copy-on-write), so a critic
 run reads the features without loading them all and calls no encoder.
 """
@@ -26,7 +32,9 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator, Sequence
+import shutil
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
 from typing import Any
@@ -48,6 +56,7 @@ META_FILE = "meta.json"
 INDEX_FILE = "index.safetensors"
 EMBEDDINGS_FILE = "embeddings.safetensors"
 SHARD_DIR = "shards"
+LOCK_FILE = ".embed.lock"
 TENSOR_NAME = "embedding"
 
 # meta.json fields and their JSON types; every one is checked before it is used.
@@ -221,6 +230,9 @@ def _read_meta(cache_dir: Path) -> dict:
                 and 0 <= pair[0] <= pair[1]
             ):
                 raise DeasError(f"{path}: '{where}.{key}' is {_show(pair)}, expected [first, end]")
+    processes = meta.get("processes", 1)
+    if not isinstance(processes, int) or isinstance(processes, bool) or processes < 1:
+        raise DeasError(f"{path}: 'processes' is {_show(processes)}, expected a count >= 1")
     ends = [(0, 0)] + [(s["episodes"][1], s["rows"][1]) for s in meta["shards"]]
     starts = [(s["episodes"][0], s["rows"][0]) for s in meta["shards"]]
     total = (meta["dataset"]["num_episodes"], meta["num_frames"])
@@ -409,6 +421,60 @@ def _take(buf: list, n: int) -> tuple[tuple[dict, list[str], torch.Tensor | None
     return (batch_images, tasks, state), rest, sum(len(t) for _, t, _ in rest)
 
 
+def launched_split() -> tuple[int, int] | None:
+    """``(processes, index)`` of a process started by ``accelerate launch`` / ``torchrun`` (their
+    ``WORLD_SIZE`` and ``RANK``), ``None`` outside such a launch (or for a launch of one process)."""
+    try:
+        world, rank = int(os.environ.get("WORLD_SIZE", "1")), int(os.environ.get("RANK", "0"))
+    except ValueError:
+        return None
+    return (world, rank) if world > 1 else None
+
+
+def resolve_split(num_shards: int | None, shard_index: int | None) -> tuple[int, int]:
+    """``(K, i)``: this process embeds part ``i`` of ``K``, from ``--num-shards/--shard-index``, else
+    from the launcher (``accelerate launch``, ``torchrun``), else ``(1, 0)``. DeasError for a
+    half-given, out-of-range or launcher-contradicting pair."""
+    launched = launched_split()
+    if num_shards is None and shard_index is None:
+        return launched or (1, 0)
+    if num_shards is None or shard_index is None:
+        raise DeasError("--num-shards and --shard-index go together (e.g. --num-shards 4 --shard-index 0)")
+    if num_shards < 1 or not 0 <= shard_index < num_shards:
+        raise DeasError(
+            f"--shard-index must be in 0..{num_shards - 1} and --num-shards >= 1, got --num-shards "
+            f"{num_shards} --shard-index {shard_index}"
+        )
+    if launched is not None and launched != (num_shards, shard_index):
+        raise DeasError(
+            f"this is process {launched[1]} of {launched[0]} of a launcher (WORLD_SIZE/RANK), but "
+            f"--num-shards {num_shards} --shard-index {shard_index} says otherwise; give one or the other"
+        )
+    return num_shards, shard_index
+
+
+def _ours(name: str) -> bool:
+    """A name ``embed`` itself puts in a cache folder (so a sibling process may find it there)."""
+    return name in (META_FILE, INDEX_FILE, SHARD_DIR, LOCK_FILE) or (
+        name.startswith(".") and (name.endswith(".tmp") or ".tmp-" in name)
+    )
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """An exclusive ``flock`` on ``<out>/.embed.lock`` between the processes writing one cache
+    (released by the kernel when a holder dies, so a kill never leaves it held)."""
+    import fcntl
+
+    fd = os.open(out / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
 def write_embedding_cache(
     dataset: str | Path,
     encoder: Encoder,
@@ -418,6 +484,8 @@ def write_embedding_cache(
     shard_frames: int = 2048,
     resume: bool = False,
     progress: bool = True,
+    num_shards: int = 1,
+    shard_index: int = 0,
 ) -> Path:
     """Embed every frame of ``dataset`` with ``encoder`` into the cache folder ``output``.
 
@@ -426,6 +494,15 @@ def write_embedding_cache(
     Returns ``output``. Raises DeasError for a cache of another encoder or dataset (or of other
     observations), a folder that is not a cache, camera or state keys the dataset lacks,
     unreadable videos, and an encoder that returns NaN/inf (nothing of it is written).
+
+    Several processes: process ``shard_index`` of ``num_shards`` (K) writes the shards ``j`` with
+    ``j % K == shard_index`` and nothing else; they need no communication (``accelerate launch``,
+    SLURM array tasks). The first to arrive creates ``meta.json`` and the index (under a ``flock``
+    on ``.embed.lock``); the last to finish joins every shard into ``embeddings.safetensors``,
+    so the cache is byte-identical to a one-process cache. A process that finds an unfinished cache
+    of the same encoder, dataset and process count, none of whose own shards are written yet, joins
+    it (its siblings started it); otherwise an unfinished cache needs ``resume``, which works with
+    any process count. More processes than shards is refused.
     """
     from safetensors.numpy import save_file
     from tqdm.auto import tqdm
@@ -434,6 +511,10 @@ def write_embedding_cache(
 
     if batch_size < 1 or shard_frames < 1:
         raise DeasError(f"--batch-size ({batch_size}) and --shard-frames ({shard_frames}) must be >= 1")
+    k, me = int(num_shards), int(shard_index)
+    if k < 1 or not 0 <= me < k:
+        raise DeasError(f"shard_index {me} of num_shards {k}: need num_shards >= 1 and 0 <= shard_index < it")
+    say = print if k == 1 else (lambda msg: print(f"embed [process {me} of {k}]: {msg}", flush=True))
     dataset, out = Path(dataset), Path(output)
     rollouts = load_rollouts(
         dataset,
@@ -446,38 +527,93 @@ def write_embedding_cache(
     source = _Source(dataset, rollouts, encoder.image_keys, encoder.history)
     enc_fp = encoder.fingerprint
     ds_fp = dataset_fingerprint(rollouts, inputs_fingerprint(source, encoder.state_keys, encoder.reads_task))
-    meta = _open_for_writing(out, enc_fp, ds_fp, resume)
-    if meta is None:
-        episodes, frames = row_index(rollouts)
-        meta = {
-            "format": CACHE_FORMAT,
-            "version": CACHE_VERSION,
-            "complete": False,
-            "encoder": enc_fp,
-            "dataset": ds_fp,
-            "dim": encoder.dim,
-            "num_frames": rollouts.num_frames,
-            "dtype": "float32",
-            "shard_frames": int(shard_frames),
-            "shards": _plan_shards(rollouts.episode_lengths, shard_frames),
-        }
-        (out / SHARD_DIR).mkdir(parents=True, exist_ok=True)
-        save_file({"episode_index": episodes, "frame_index": frames}, str(out / INDEX_FILE))
-        atomic_write_json(meta, out / META_FILE)
-    elif meta["complete"]:
-        print(f"{out}: embedding cache already complete ({meta['num_frames']} frames x {meta['dim']})")
+    plan = _plan_shards(rollouts.episode_lengths, shard_frames)
+    if not (out / META_FILE).is_file():
+        if k > len(plan):
+            raise DeasError(
+                f"{k} processes but {dataset} makes only {len(plan)} shard(s) of whole episodes at "
+                f"--shard-frames {shard_frames}: run at most {len(plan)} processes (--num_processes or "
+                "--num-shards), or lower --shard-frames"
+            )
+        if out.exists() and (not out.is_dir() or not all(_ours(p.name) for p in out.iterdir())):
+            raise DeasError(f"{out}: exists and is not an embedding cache; refusing to write into it")
+    out.mkdir(parents=True, exist_ok=True)
+    with _locked(out):
+        created = not (out / META_FILE).is_file()
+        if created:  # first here: sweep what a killed creation left, then index and meta.json
+            for stale in out.glob(".*.tmp"):
+                stale.unlink(missing_ok=True)
+            episodes, frames = row_index(rollouts)
+            meta = {
+                "format": CACHE_FORMAT,
+                "version": CACHE_VERSION,
+                "complete": False,
+                "encoder": enc_fp,
+                "dataset": ds_fp,
+                "dim": encoder.dim,
+                "num_frames": rollouts.num_frames,
+                "dtype": "float32",
+                "shard_frames": int(shard_frames),
+                "shards": plan,
+                "processes": k,
+            }
+            (out / SHARD_DIR).mkdir(exist_ok=True)
+            index = out / f".{INDEX_FILE}.{os.getpid()}.tmp"
+            save_file({"episode_index": episodes, "frame_index": frames}, str(index))
+            os.replace(index, out / INDEX_FILE)
+            atomic_write_json(meta, out / META_FILE)
+        else:
+            meta = _open_for_writing(out, enc_fp, ds_fp)
+    if meta["complete"]:
+        say(f"{out}: embedding cache already complete ({meta['num_frames']} frames x {meta['dim']})")
+        _finish(out, meta, rollouts, say)
         return out
-    (out / SHARD_DIR).mkdir(exist_ok=True)
-    for stale in (out / SHARD_DIR).glob(".*.tmp-*"):
-        stale.unlink()
-
+    shards = meta["shards"]
+    if k > len(shards):
+        raise DeasError(
+            f"{out}: {k} processes but the cache has only {len(shards)} shard(s) (its plan is kept on "
+            f"resume): run at most {len(shards)} processes (--num_processes or --num-shards)"
+        )
     dim = int(meta["dim"])
+    valid = [_shard_is_valid(out / s["file"], s["rows"][1] - s["rows"][0], dim) for s in shards]
+    mine = [j for j in range(len(shards)) if j % k == me]
+    if not created:
+        before = meta.get("processes")
+        joining = not resume and k > 1 and before == k and not any(valid[j] for j in mine)
+        if not resume and not joining:
+            started = (
+                f" (started by {before} processes; it may be resumed with any count)" if before != k else ""
+            )
+            raise DeasError(
+                f"{out}: holds an unfinished embedding cache of this encoder{started}; pass --resume to "
+                "continue it"
+            )
+        done = sum(valid)
+        if joining:
+            say(
+                f"joining the unfinished cache its sibling processes started ({done} of {len(shards)} shards written)"
+            )
+        elif before not in (None, k):
+            say(
+                f"resuming a cache started by {before} process(es) with {k}: {done} of {len(shards)} shards are "
+                f"kept, the rest are redistributed (shard j to process j mod {k})"
+            )
+    (out / SHARD_DIR).mkdir(exist_ok=True)
+    for j in mine:  # only this process writes these shards, so their leftovers are stale
+        for stale in (out / SHARD_DIR).glob(f".{PurePosixPath(shards[j]['file']).name}.tmp-*"):
+            stale.unlink(missing_ok=True)
+
     row_episode, row_frame = row_index(rollouts)
-    todo = [
-        s for s in meta["shards"] if not _shard_is_valid(out / s["file"], s["rows"][1] - s["rows"][0], dim)
-    ]
-    done_rows = meta["num_frames"] - sum(s["rows"][1] - s["rows"][0] for s in todo)
-    bar = tqdm(total=meta["num_frames"], initial=done_rows, unit="frame", desc="embed", disable=not progress)
+    todo = [shards[j] for j in mine if not valid[j]]
+    total = sum(shards[j]["rows"][1] - shards[j]["rows"][0] for j in mine)
+    left = sum(s["rows"][1] - s["rows"][0] for s in todo)
+    bar = tqdm(
+        total=total,
+        initial=total - left,
+        unit="frame",
+        desc="embed" if k == 1 else f"embed {me}/{k}",
+        disable=not progress,
+    )
     for shard in todo:
         parts, row = [], shard["rows"][0]
         for images, tasks, state in source.batches(*shard["episodes"], batch_size):
@@ -503,25 +639,55 @@ def write_embedding_cache(
         save_file({TENSOR_NAME: np.concatenate(parts)}, str(tmp))
         os.replace(tmp, path)
     bar.close()
-
-    def chunks() -> Iterator[np.ndarray]:
-        from safetensors import safe_open
-
-        for s in meta["shards"]:
-            path = out / s["file"]
-            with safe_open(str(path), framework="numpy") as f:
-                values = f.get_tensor(TENSOR_NAME)
-            rows = slice(*s["rows"])
-            _check_cached(values, path, row_episode[rows], row_frame[rows])
-            yield values
-
-    _write_streamed(out / EMBEDDINGS_FILE, (meta["num_frames"], dim), chunks(), {"format": CACHE_FORMAT})
-    meta["complete"] = True
-    atomic_write_json(meta, out / META_FILE)
-    for s in meta["shards"]:
-        (out / s["file"]).unlink()
-    (out / SHARD_DIR).rmdir()
+    _finish(out, meta, rollouts, say)
     return out
+
+
+def _finish(out: Path, meta: dict, rollouts: Rollouts, say: Callable[[str], None]) -> bool:
+    """Join the shards into ``embeddings.safetensors`` once every shard is written (by whichever
+    process gets here last, under the lock); ``True`` when the cache is complete."""
+    from safetensors import safe_open
+
+    with _locked(out):
+        if (out / META_FILE).is_file():
+            meta = _read_meta(out)
+        if meta["complete"]:
+            (out / LOCK_FILE).unlink(missing_ok=True)
+            return True
+        dim = int(meta["dim"])
+        missing = [
+            s
+            for s in meta["shards"]
+            if not _shard_is_valid(out / s["file"], s["rows"][1] - s["rows"][0], dim)
+        ]
+        if missing:
+            say(
+                f"this process's shards are written; {len(missing)} of {len(meta['shards'])} shards are still "
+                "being written by the other processes (the last one to finish joins them)"
+            )
+            return False
+        row_episode, row_frame = row_index(rollouts)
+
+        def chunks() -> Iterator[np.ndarray]:
+            for s in meta["shards"]:
+                path = out / s["file"]
+                with safe_open(str(path), framework="numpy") as f:
+                    values = f.get_tensor(TENSOR_NAME)
+                rows = slice(*s["rows"])
+                _check_cached(values, path, row_episode[rows], row_frame[rows])
+                yield values
+
+        for stale in out.glob(f".{EMBEDDINGS_FILE}.tmp-*"):
+            stale.unlink(missing_ok=True)
+        _write_streamed(out / EMBEDDINGS_FILE, (meta["num_frames"], dim), chunks(), {"format": CACHE_FORMAT})
+        meta.pop("processes", None)  # how it was written is not part of what it is
+        meta["complete"] = True
+        atomic_write_json(meta, out / META_FILE)
+        for s in meta["shards"]:
+            (out / s["file"]).unlink()
+        shutil.rmtree(out / SHARD_DIR)
+        (out / LOCK_FILE).unlink(missing_ok=True)
+    return True
 
 
 def _check_cached(values: np.ndarray, path: Path, episodes: np.ndarray, frames: np.ndarray) -> None:
@@ -534,12 +700,8 @@ def _check_cached(values: np.ndarray, path: Path, episodes: np.ndarray, frames: 
         ) from None
 
 
-def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict, resume: bool) -> dict | None:
-    """The existing cache's meta when it may be continued, ``None`` for a fresh folder."""
-    if not (out / META_FILE).is_file():
-        if out.exists() and (not out.is_dir() or any(out.iterdir())):
-            raise DeasError(f"{out}: exists and is not an embedding cache; refusing to write into it")
-        return None
+def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict) -> dict:
+    """The existing cache's meta when this encoder and dataset may continue it (DeasError otherwise)."""
     meta = _read_meta(out)
     hint = f"choose another --output or delete {out}"
     if meta["encoder"].get("dtype") not in (None, enc_fp.get("dtype")):
@@ -556,10 +718,6 @@ def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict, resume: bool) -> dic
         raise DeasError(
             f"{out}: the cache belongs to another dataset ({meta['dataset'].get('source')}), not "
             f"{ds_fp['source']} ({diff}); choose another --output or delete {out}"
-        )
-    if not meta["complete"] and not resume:
-        raise DeasError(
-            f"{out}: holds an unfinished embedding cache of this encoder; pass --resume to continue it"
         )
     return meta
 
@@ -704,7 +862,15 @@ class EmbedConfig:
     )
     image_keys: str | None = option(None, help="comma-separated cameras in prompt order (default: all)")
     layer: int = option(-1, help="hidden layer to mean-pool (-1: the last)")
-    shard_frames: int = option(2048, help="frames per shard, the unit of resuming")
+    shard_frames: int = option(
+        2048, help="frames per shard, the unit of resuming and of splitting across processes"
+    )
+    num_shards: int | None = option(
+        None,
+        help="split the work into K parts, one per process (SLURM array tasks); under accelerate launch / "
+        "torchrun it is WORLD_SIZE",
+    )
+    shard_index: int | None = option(None, help="which part (0..K-1) this process writes; default: RANK")
     resume: bool = option(False, help="continue an unfinished cache in --output")
     offline: bool = option(False, help="never contact the Hugging Face hub")
     processor_arg: list[str] = option(
@@ -717,6 +883,7 @@ class EmbedConfig:
         for flag, value in (("--batch-size", self.batch_size), ("--shard-frames", self.shard_frames)):
             if value < 1:
                 raise DeasError(f"{flag} must be >= 1, got {value}")
+        resolve_split(self.num_shards, self.shard_index)
 
 
 def run(cfg: EmbedConfig) -> int:
@@ -731,12 +898,17 @@ def run(cfg: EmbedConfig) -> int:
             processor_kwargs[key] = json.loads(value)
         except ValueError:
             processor_kwargs[key] = value
+    num_shards, shard_index = resolve_split(cfg.num_shards, cfg.shard_index)
+    device = cfg.device
+    local = os.environ.get("LOCAL_RANK")
+    if device is None and launched_split() and local is not None and torch.cuda.is_available():
+        device = f"cuda:{int(local) % torch.cuda.device_count()}"  # one GPU per launched process
     encoder = encoder_from_spec(
         cfg.encoder,
         dataset=cfg.dataset,
         image_keys=[k.strip() for k in cfg.image_keys.split(",") if k.strip()] if cfg.image_keys else None,
         layer=cfg.layer,
-        device=cfg.device,
+        device=device,
         dtype=cfg.dtype,
         local_files_only=cfg.offline,
         processor_kwargs=processor_kwargs,
@@ -748,9 +920,12 @@ def run(cfg: EmbedConfig) -> int:
         batch_size=cfg.batch_size,
         shard_frames=cfg.shard_frames,
         resume=cfg.resume,
+        num_shards=num_shards,
+        shard_index=shard_index,
     )
     meta = _read_meta(out)
-    print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {_short(meta['encoder'])})")
+    if meta["complete"]:
+        print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {_short(meta['encoder'])})")
     return 0
 
 
