@@ -1,25 +1,54 @@
 """The RoboCasa Kitchen evaluation recipe (the DEAS paper's VLA benchmark): ``deas-vla robocasa``.
 
-What it knows (read from robocasa/robocasa, branches ``v0.2`` and ``main`` = 1.0):
+What it knows (read from robocasa/robocasa, tag ``v0.2`` and ``main`` = 1.0.1, and from the public
+DEAS evaluation, csmile-1006/DEAS-Isaac-GR00T ``scripts/eval_policy_robocasa.py``):
 
 - the 24 atomic tasks under their RoboCasa 0.2 names and the 1.0 names (1.0 renamed ``PnP*`` to
   ``PickPlace*`` and folded the door tasks into ``OpenCabinet`` / ``CloseCabinet``, without
   aliases), with each version's horizon (``dataset_registry.py``), and the paper's four tasks;
 - ``robocasa.utils.env_utils.create_env(env_name, robots="PandaOmron", camera_names=[left, right,
-  wrist], camera_widths/heights=128, seed, obj_instance_split, layout_and_style_ids)``, control at
-  20 Hz, success from ``env._check_success()`` (rewards are always 0);
-- the object split: 0.2 ``"A"`` (seen) / ``"B"`` (unseen), 1.0 ``"pretrain"`` / ``"target"``;
-  rollouts are collected on seen objects, evaluation uses only unseen objects;
-- the evaluation plan: 50 episodes over 5 scenes (0.2's ``create_eval_env`` layouts/styles
-  (1,1) (2,2) (4,4) (6,9) (7,10)), for each of 3 seeds: 150 episodes.
+  wrist], camera_widths/heights, seed, obj_instance_split, layout_and_style_ids | layout_ids +
+  style_ids)`` (1.0 adds ``split``), control at 20 Hz, success from ``env._check_success()``
+  (0.2's ``Kitchen.reward`` is always 0, 1.0's is ``float(success)``; the recipe records
+  ``float(success)`` in both);
+- cameras at 256 px, the size of the public DEAS data and checkpoints and of RoboCasa 1.0's gym
+  wrapper (``create_env``'s own default is 128; ``--camera-size`` changes it);
+- the scene protocol (:func:`scene_protocol`). RoboCasa 0.2: evaluation on unseen objects
+  (``obj_instance_split="B"``) in the 5 scenes of 0.2's ``create_eval_env``, layouts/styles (1,1)
+  (2,2) (4,4) (6,9) (7,10); collection on seen objects (``"A"``) in every layout with the styles
+  the evaluation does not use. RoboCasa 1.0: collection with ``split="pretrain"`` (objects
+  ``"pretrain"``, kitchens 11..60), evaluation with ``split="target"`` (objects ``"target"``, the
+  10 target kitchens (1,1)..(10,10), drawn per episode from the seeded ``env.rng``); 0.2's scene
+  ids name other kitchens in 1.0. The public DEAS code collects in its evaluation env instead;
+- the evaluation plan: 50 episodes per seed group (0.2: 10 per scene), 3 seed groups, 150 episodes;
+- success counting (``--success-check``): ``step`` checks after every step and ends the episode at
+  the first success; ``chunk`` is the public DEAS evaluation's: checked only at chunk boundaries
+  (every ``H`` steps, and at the horizon), OR-ed over the episode, which always runs to the
+  horizon. A success that holds for a few steps between two boundaries counts under ``step`` only.
 
-Observations are mapped to a GR00T-style dict (``video.left_view`` / ``video.right_view`` /
-``video.wrist_view``, ``state.end_effector_position_relative``, ``state.end_effector_rotation_relative``,
-``state.gripper_qpos``, ``state.base_position``, ``state.base_rotation``,
-``annotation.human.action.task_description``), as RoboCasa's own GR00T wrapper does, and to LeRobot
-keys (``observation.state`` = those states concatenated, ``observation.images.<view>``, ``task``),
-so either adapter can drive the env. Rollouts go to a LeRobot v3.0 dataset for ``train-critic``
-(after ``deas-vla embed`` for image features); evaluation writes the same table and plots as the demo.
+Policies and the one conversion point (:class:`RoboCasaPolicyAdapter`): the recipe's own
+vocabulary is the env's. Observations carry LeRobot keys (``observation.state`` = the
+:data:`STATE_PARTS` concatenated, ``observation.images.{left,right,wrist}_view``, ``task``): what
+rollouts store and critics read. Actions are the env's 12-dim PandaOmron action in
+:data:`ACTION_PARTS` order with the gripper and the base mode in ``-1 / +1``: what rollouts store,
+what every method's critic scores and what ``env.step`` gets. What the policy itself reads goes under
+``policy.*`` keys and what it emits is converted to the env's action inside the adapter, before any
+critic sees a candidate:
+
+- a GR00T-style policy reads ``video.*`` / ``state.*`` / the instruction key its modality config
+  names (GR00T N1.5's RoboCasa data config and the DEAS data: ``video.left_view`` ...,
+  ``annotation.human.action.task_description``; RoboCasa 1.0's gym wrapper:
+  ``video.robot0_agentview_left`` ..., ``annotation.human.task_description``; without a modality
+  config the former). Its action parts are requested in :data:`ACTION_PARTS` order by name
+  (``action_keys=``, checked), and ``gripper_close`` / ``control_mode`` (``{0, 1}``) become
+  ``-1 / +1`` as RoboCasa's ``unmap_action`` does (``< 0.5`` is ``-1``);
+- a ``lerobot:`` policy reads and emits its training data's layout, taken from that dataset's
+  ``meta/modality.json`` (``--modality``, else found beside the checkpoint or through its
+  ``train_config.json``; refused without one): ``observation.state`` in its column order, its image
+  keys, and actions in its column order (RoboCasa 1.0 / DEAS data: base_motion, control_mode,
+  end_effector_position, end_effector_rotation, gripper_close) mapped back to the env's;
+  ``robocasa collect`` writes such a file for its own rollouts;
+- a ``<module>:<function>`` callable reads the recipe's LeRobot keys and emits env actions.
 
 RoboCasa is not on PyPI and its kitchen assets (~10 GB) come from its own script; without them
 every subcommand except ``tasks`` prints the installation steps and exits with status 2.
@@ -31,6 +60,7 @@ import importlib
 import json
 import os
 import sys
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +86,17 @@ STATE_PARTS = (
     ("base_position", "robot0_base_pos", 3),
     ("base_rotation", "robot0_base_quat", 4),
 )
+#: every state part a RoboCasa / DEAS ``modality.json`` may name, and its robosuite observation
+RAW_STATE = {
+    **{name: (key, dim) for name, key, dim in STATE_PARTS},
+    "end_effector_position_absolute": ("robot0_eef_pos", 3),
+    "end_effector_rotation_absolute": ("robot0_eef_quat", 4),
+    "gripper_qvel": ("robot0_gripper_qvel", 2),
+    "joint_position": ("robot0_joint_pos", 7),
+    "joint_position_cos": ("robot0_joint_pos_cos", 7),
+    "joint_position_sin": ("robot0_joint_pos_sin", 7),
+    "joint_velocity": ("robot0_joint_vel", 7),
+}
 #: GR00T action parts, in the order of the 12-dim PandaOmron env action
 ACTION_PARTS = (
     ("end_effector_position", 3),
@@ -65,9 +106,17 @@ ACTION_PARTS = (
     ("control_mode", 1),
 )
 ACTION_DIM = 12
+#: env-action dims that are -1 / +1 switches: the gripper and the base mode
+BINARY_DIMS = {"gripper_close": 6, "control_mode": 11}
 EVAL_SCENES = ((1, 1), (2, 2), (4, 4), (6, 9), (7, 10))
+#: 0.2 styles the evaluation scenes do not use (0.2 has styles 0..11): collection kitchens
+COLLECT_STYLES_V02 = tuple(s for s in range(12) if s not in {st for _, st in EVAL_SCENES})
 PAPER_TASKS = ("CoffeeSetupMug", "PnPCounterToMicrowave", "PnPMicrowaveToCounter", "TurnOffStove")
 CONTROL_FREQ = 20
+CAMERA_SIZE = 256
+#: what a policy reads sits under this prefix in the recipe's observations (never in datasets)
+POLICY_PREFIX = "policy."
+GROOT_LANGUAGE = "annotation.human.action.task_description"
 
 
 @dataclass(frozen=True)
@@ -147,10 +196,14 @@ def find_task(name: str) -> RoboCasaTask:
     raise DeasError(f"unknown RoboCasa task {name!r}; valid tasks: {', '.join(all_task_names())}")
 
 
+def is_v02(version: str) -> bool:
+    return str(version).startswith("0.")
+
+
 def env_name(name: str, version: str) -> str:
     """The env class name of task ``name`` in RoboCasa ``version`` (``"0.2"`` or ``"1.0"``)."""
     t = find_task(name)
-    if version.startswith("0."):
+    if is_v02(version):
         if name == t.v10 and name != t.v02 and sum(x.v10 == name for x in TASKS) > 1:
             raise DeasError(
                 f"{name!r} is a RoboCasa 1.0 task with several 0.2 counterparts; name the 0.2 task"
@@ -161,36 +214,73 @@ def env_name(name: str, version: str) -> str:
 
 def horizon(name: str, version: str) -> int:
     t = find_task(name)
-    return t.horizon_v02 if version.startswith("0.") else t.horizon_v10
+    return t.horizon_v02 if is_v02(version) else t.horizon_v10
 
 
 def object_split(version: str, unseen: bool) -> str:
     """RoboCasa's ``obj_instance_split`` for seen (collection) or unseen (evaluation) objects."""
-    if version.startswith("0."):
+    if is_v02(version):
         return "B" if unseen else "A"
     return "target" if unseen else "pretrain"
 
 
+def scene_protocol(version: str, evaluation: bool) -> list[tuple[tuple[int, int] | None, dict[str, Any]]]:
+    """The ``create_env`` scene / object arguments of a collection or an evaluation, one entry per
+    env to create: ``(scene or None, kwargs)`` (module docstring)."""
+    if is_v02(version):
+        if evaluation:
+            return [(s, {"obj_instance_split": "B", "layout_and_style_ids": [s]}) for s in EVAL_SCENES]
+        return [(None, {"obj_instance_split": "A", "style_ids": list(COLLECT_STYLES_V02)})]
+    return [(None, {"split": "target" if evaluation else "pretrain"})]
+
+
+def protocol_text(version: str, evaluation: bool) -> str:
+    """One line saying which scenes and objects a collection or evaluation uses."""
+    if is_v02(version):
+        if evaluation:
+            return (
+                f"RoboCasa {version}: unseen objects (obj_instance_split 'B'), the 5 evaluation scenes "
+                f"(layout, style) {list(EVAL_SCENES)}"
+            )
+        return (
+            f"RoboCasa {version}: seen objects (obj_instance_split 'A'), all layouts, styles "
+            f"{list(COLLECT_STYLES_V02)} (none of the evaluation styles)"
+        )
+    if evaluation:
+        return (
+            f"RoboCasa {version}: split 'target' (target objects, target kitchens (1,1)..(10,10), drawn per "
+            "episode from the seeded env.rng)"
+        )
+    return f"RoboCasa {version}: split 'pretrain' (pretrain objects, kitchens 11..60)"
+
+
 @dataclass(frozen=True)
 class Trial:
-    """One evaluation episode: its scene ``(layout, style)``, its seed and which seed group it is in."""
+    """One evaluation episode: its scene ``(layout, style)`` (``None``: drawn by the env), its
+    seed and which seed group it is in."""
 
-    scene: tuple[int, int]
+    scene: tuple[int, int] | None
     seed: int
     group: int
 
 
 def eval_plan(
-    episodes: int = 50, num_seeds: int = 3, scenes=EVAL_SCENES, base_seed: int = 2_000_000
+    episodes: int = 50, num_seeds: int = 3, scenes: Sequence[Any] = EVAL_SCENES, base_seed: int = 2_000_000
 ) -> list[Trial]:
-    """``episodes`` trials per seed group spread evenly over ``scenes``, for ``num_seeds`` groups
-    (the paper: 50 x 3 = 150). Seeds are disjoint from collection seeds (which start at 0)."""
+    """``episodes`` trials per seed group spread evenly over ``scenes`` (``(None,)``: one env that
+    draws its scene), for ``num_seeds`` groups (the paper: 50 x 3 = 150). Seeds are disjoint from
+    collection seeds (which start at 0)."""
     if episodes < 1 or num_seeds < 1 or not scenes:
         raise DeasError(
             f"evaluation plan needs episodes >= 1, seeds >= 1 and scenes, got {episodes}, {num_seeds}"
         )
+
+    def scene(i: int) -> tuple[int, int] | None:
+        s = scenes[i % len(scenes)]
+        return None if s is None else (int(s[0]), int(s[1]))
+
     return [
-        Trial(scene=tuple(scenes[i % len(scenes)]), seed=base_seed + 100_000 * g + i, group=g)
+        Trial(scene=scene(i), seed=base_seed + 100_000 * g + i, group=g)
         for g in range(num_seeds)
         for i in range(episodes)
     ]
@@ -200,75 +290,425 @@ def collection_plan(episodes: int, base_seed: int = 0) -> list[int]:
     return [base_seed + i for i in range(episodes)]
 
 
-# ---- observation mapping (pure, tested on robosuite) ------------------------------------------------
-def _image(raw: dict[str, np.ndarray], cam: str) -> np.ndarray:
-    return np.ascontiguousarray(np.asarray(raw[f"{cam}_image"], dtype=np.uint8)[::-1])
+# ---- observation mapping ------------------------------------------------------------------------------
+def _image(raw: Mapping[str, np.ndarray], cam: str) -> np.ndarray:
+    """An upright image: robosuite / MuJoCo store rows bottom first."""
+    key = f"{cam}_image"
+    if key not in raw:
+        raise DeasError(f"RoboCasa observation has no {key!r} (camera {cam}); it has {sorted(raw)}")
+    return np.ascontiguousarray(np.asarray(raw[key], dtype=np.uint8)[::-1])
 
 
-def state_vector(raw: dict[str, np.ndarray], parts=STATE_PARTS) -> np.ndarray:
+def _raw(raw: Mapping[str, np.ndarray], key: str, dim: int | None = None) -> np.ndarray:
+    if key not in raw:
+        raise DeasError(f"RoboCasa observation lacks {key!r} (robot {ROBOT} expected); it has {sorted(raw)}")
+    a = np.asarray(raw[key], dtype=np.float32).reshape(-1)
+    if dim is not None and a.shape[0] != dim:
+        raise DeasError(f"RoboCasa observation {key!r} has {a.shape[0]} values, expected {dim}")
+    return a
+
+
+def state_vector(raw: Mapping[str, np.ndarray], parts=STATE_PARTS) -> np.ndarray:
     missing = [key for _, key, _ in parts if key not in raw]
     if missing:
         raise DeasError(
             f"RoboCasa observation lacks {missing} (robot {ROBOT} expected); it has {sorted(raw)}"
         )
-    return np.concatenate([np.asarray(raw[key], dtype=np.float32).reshape(-1) for _, key, _ in parts])
+    return np.concatenate([_raw(raw, key) for _, key, _ in parts])
 
 
 def to_groot(
-    raw: dict[str, np.ndarray], task: str, cameras=CAMERAS, parts=STATE_PARTS, views=VIEWS
+    raw: Mapping[str, np.ndarray], task: str, cameras=CAMERAS, parts=STATE_PARTS, views=VIEWS
 ) -> dict[str, Any]:
-    """A RoboCasa observation as GR00T takes it: ``(1, D)`` states, ``(1, H, W, 3)`` videos, the instruction."""
-    out: dict[str, Any] = {
-        f"state.{name}": np.asarray(raw[key], dtype=np.float32).reshape(1, -1) for name, key, _ in parts
-    }
+    """A RoboCasa observation as GR00T N1.5's RoboCasa data config names it: ``(1, D)`` states,
+    ``(1, H, W, 3)`` videos, the instruction."""
+    out: dict[str, Any] = {f"state.{name}": _raw(raw, key)[None] for name, key, _ in parts}
     for cam in cameras:
         out[f"video.{views.get(cam, cam)}"] = _image(raw, cam)[None]
-    out["annotation.human.action.task_description"] = [task]
+    out[GROOT_LANGUAGE] = [task]
     return out
 
 
 def to_lerobot(
-    raw: dict[str, np.ndarray], task: str, cameras=CAMERAS, parts=STATE_PARTS, views=VIEWS
+    raw: Mapping[str, np.ndarray], task: str, cameras=CAMERAS, parts=STATE_PARTS, views=VIEWS
 ) -> dict[str, Any]:
-    """A RoboCasa observation under LeRobot keys: ``observation.state``, ``observation.images.<view>``, ``task``."""
+    """A RoboCasa observation under the recipe's LeRobot keys: ``observation.state``,
+    ``observation.images.<view>``, ``task`` (what rollouts store and critics read)."""
     out: dict[str, Any] = {STATE_KEY: state_vector(raw, parts), TASK_KEY: task}
     for cam in cameras:
         out[IMAGE_PREFIX + views.get(cam, cam)] = _image(raw, cam)
     return out
 
 
-def groot_action_to_env(chunk: np.ndarray) -> np.ndarray:
-    """``(..., 12)`` actions in GR00T's RoboCasa convention (gripper_close and control_mode in
-    ``{0, 1}``) to the env's (``-1`` / ``+1``), as RoboCasa's ``unmap_action`` does."""
-    a = np.array(chunk, dtype=np.float32, copy=True)
-    if a.shape[-1] != ACTION_DIM:
-        raise DeasError(f"RoboCasa {ROBOT} actions have {ACTION_DIM} dims, got shape {a.shape}")
-    for i in (6, 11):
-        a[..., i] = np.where(a[..., i] < 0.5, -1.0, 1.0)
-    return a
-
-
 def state_names(parts=STATE_PARTS) -> list[str]:
     return [f"{name}_{i}" for name, _, dim in parts for i in range(dim)]
 
 
+def action_names() -> list[str]:
+    return [f"{n}_{i}" for n, d in ACTION_PARTS for i in range(d)]
+
+
+# ---- what a policy reads and emits ------------------------------------------------------------------
+@dataclass(frozen=True)
+class PolicyView:
+    """How one policy sees the env: the observation it reads (:meth:`observation`, put under
+    ``policy.*`` keys) and how its actions become the env's (:meth:`to_env`).
+
+    ``kind``: ``gr00t`` (``state.<name>`` ``(1, d)`` arrays, ``video.<key>`` ``(1, H, W, 3)``),
+    ``lerobot`` (``observation.state`` concatenated, images under their keys, ``task``) or ``env``
+    (the recipe's own observation, env actions). ``action_slices``: for each env part in
+    :data:`ACTION_PARTS` order, its ``(start, end)`` in the policy's action vector.
+    ``thresholds``: env dim -> the policy value below which that switch is ``-1``.
+    """
+
+    kind: str
+    states: tuple[tuple[str, str, int], ...] = ()
+    videos: tuple[tuple[str, str], ...] = ()
+    language_key: str = TASK_KEY
+    action_dim: int = ACTION_DIM
+    action_slices: tuple[tuple[int, int], ...] = ()
+    thresholds: tuple[tuple[int, float], ...] = ()
+    source: str = ""
+
+    @property
+    def cameras(self) -> tuple[str, ...]:
+        return tuple(cam for cam, _ in self.videos)
+
+    def observation(self, raw: Mapping[str, np.ndarray], task: str) -> dict[str, Any]:
+        """What the policy reads, under ``policy.*`` keys (empty for ``env``)."""
+        if self.kind == "env":
+            return {}
+        out: dict[str, Any] = {}
+        if self.kind == "gr00t":
+            for name, key, dim in self.states:
+                out[f"state.{name}"] = _raw(raw, key, dim)[None]
+            for cam, key in self.videos:
+                out[key] = _image(raw, cam)[None]
+            out[self.language_key] = [task]
+        else:
+            out[STATE_KEY] = np.concatenate([_raw(raw, key, dim) for _, key, dim in self.states])
+            for cam, key in self.videos:
+                out[key] = _image(raw, cam)
+            out[self.language_key] = task
+        return {POLICY_PREFIX + k: v for k, v in out.items()}
+
+    def to_env(self, chunks: Any) -> Any:
+        """``(..., A_policy)`` actions (torch) -> ``(..., 12)`` env actions: parts reordered into
+        :data:`ACTION_PARTS` order, the switches set to ``-1 / +1``. The one conversion point."""
+        import torch
+
+        if chunks.shape[-1] != self.action_dim:
+            raise DeasError(
+                f"the policy gave {chunks.shape[-1]}-dim actions, but its layout ({self.source}) has "
+                f"{self.action_dim} dims"
+            )
+        if self.action_slices:
+            chunks = torch.cat([chunks[..., s:e] for s, e in self.action_slices], dim=-1)
+        out = chunks.clone()
+        for dim, threshold in self.thresholds:
+            out[..., dim] = torch.where(chunks[..., dim] < threshold, -1.0, 1.0).to(out.dtype)
+        return out
+
+
+ENV_VIEW = PolicyView(kind="env", source="the env's own action")
+
+
+def _camera_for(name: str, where: str) -> str:
+    by_view = {v: c for c, v in VIEWS.items()}
+    if name in by_view:
+        return by_view[name]
+    if name in CAMERAS:
+        return name
+    raise DeasError(
+        f"{where} names a camera view {name!r}; RoboCasa's are {list(CAMERAS)} (or {list(by_view)})"
+    )
+
+
+def _state_part(name: str, where: str, width: int | None = None) -> tuple[str, str, int]:
+    if name not in RAW_STATE:
+        raise DeasError(
+            f"{where} names a state part {name!r} the recipe cannot read; known: {list(RAW_STATE)}"
+        )
+    key, dim = RAW_STATE[name]
+    if width is not None and width != dim:
+        raise DeasError(f"{where}: state part {name!r} has width {width}, but {key} has {dim} values")
+    return name, key, dim
+
+
+def _modality_keys(modality: Any, group: str) -> list[str]:
+    if not modality or group not in modality:
+        return []
+    entry = modality[group]
+    keys = getattr(entry, "modality_keys", None)
+    if keys is None and isinstance(entry, Mapping):
+        keys = entry.get("modality_keys")
+    return list(keys or [])
+
+
+def groot_view(policy: Any) -> PolicyView:
+    """The view of a GR00T-style policy, from its modality config (GR00T N1.5's RoboCasa names
+    without one). Its action parts are asked for in :data:`ACTION_PARTS` order (``action_keys=``)."""
+    get = getattr(policy, "get_modality_config", None)
+    modality = get() if callable(get) else None
+    where = f"{type(policy).__name__}'s modality config"
+    strip = lambda k, g: k[len(g) + 1 :] if k.startswith(g + ".") else k  # noqa: E731
+    state_names_ = [strip(k, "state") for k in _modality_keys(modality, "state")]
+    video_names = [strip(k, "video") for k in _modality_keys(modality, "video")]
+    language = _modality_keys(modality, "language")
+    states = tuple(_state_part(n, where) for n in state_names_) if state_names_ else tuple(STATE_PARTS)
+    if video_names:
+        videos = tuple((_camera_for(n, where), f"video.{n}") for n in video_names)
+    else:
+        videos = tuple((cam, f"video.{VIEWS[cam]}") for cam in CAMERAS)
+    lang = language[0] if language else GROOT_LANGUAGE
+    if not lang.startswith("annotation."):
+        lang = f"annotation.{lang}"
+    actions = [strip(k, "action") for k in _modality_keys(modality, "action")]
+    if actions and sorted(actions) != sorted(n for n, _ in ACTION_PARTS):
+        raise DeasError(
+            f"{where} has action parts {actions}; RoboCasa's {ROBOT} GR00T parts are {[n for n, _ in ACTION_PARTS]}"
+        )
+    return PolicyView(
+        kind="gr00t",
+        states=states,
+        videos=videos,
+        language_key=lang,
+        thresholds=tuple((d, 0.5) for d in BINARY_DIMS.values()),
+        source=f"GR00T parts {[n for n, _ in ACTION_PARTS]}, switches in {{0, 1}}",
+    )
+
+
+def lerobot_view(modality: Mapping[str, Any], where: str) -> PolicyView:
+    """The view of a LeRobot policy trained on a dataset whose ``meta/modality.json`` is ``modality``:
+    ``observation.state`` and the actions in its column order, its image keys."""
+    try:
+        state = sorted(
+            ((n, int(p["start"]), int(p["end"])) for n, p in modality["state"].items()), key=lambda x: x[1]
+        )
+        action = {n: (int(p["start"]), int(p["end"]), p.get("range")) for n, p in modality["action"].items()}
+        video = {
+            n: (p or {}).get("original_key") or f"{IMAGE_PREFIX}{n}" for n, p in modality["video"].items()
+        }
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise DeasError(
+            f"{where}: expected 'state' and 'action' parts with 'start' / 'end' and a 'video' group ({exc})"
+        ) from exc
+    pos = 0
+    states = []
+    for name, start, end in state:
+        if start != pos:
+            raise DeasError(
+                f"{where}: state parts leave a gap or overlap at column {pos} ({name} starts at {start})"
+            )
+        states.append(_state_part(name, where, end - start))
+        pos = end
+    want = dict(ACTION_PARTS)
+    if sorted(action) != sorted(want):
+        raise DeasError(
+            f"{where}: action parts are {sorted(action)}; RoboCasa's {ROBOT} parts are {list(want)}"
+        )
+    slices, thresholds = [], []
+    for name, width in ACTION_PARTS:
+        start, end, rng = action[name]
+        if end - start != width:
+            raise DeasError(f"{where}: action part {name!r} has width {end - start}, expected {width}")
+        slices.append((start, end))
+        if name in BINARY_DIMS:
+            lo, hi = (float(rng[0]), float(rng[1])) if rng else (0.0, 1.0)
+            thresholds.append((BINARY_DIMS[name], (lo + hi) / 2))
+    order = [n for n, _ in sorted(action.items(), key=lambda kv: kv[1][0])]
+    return PolicyView(
+        kind="lerobot",
+        states=tuple(states),
+        videos=tuple((_camera_for(n, where), key) for n, key in video.items()),
+        language_key=TASK_KEY,
+        action_dim=max(e for _, e, _ in action.values()),
+        action_slices=tuple(slices),
+        thresholds=tuple(thresholds),
+        source=f"{where}: actions {order}",
+    )
+
+
+def rollout_modality(cameras=CAMERAS) -> dict[str, Any]:
+    """The ``meta/modality.json`` of the rollouts ``robocasa collect`` writes (env actions, switches in -1 / +1)."""
+    state, pos = {}, 0
+    for name, _, dim in STATE_PARTS:
+        state[name] = {"original_key": STATE_KEY, "start": pos, "end": pos + dim}
+        pos += dim
+    action, pos = {}, 0
+    for name, dim in ACTION_PARTS:
+        action[name] = {"original_key": "action", "start": pos, "end": pos + dim}
+        if name in BINARY_DIMS:
+            action[name]["range"] = [-1, 1]
+        pos += dim
+    video = {VIEWS.get(c, c): {"original_key": IMAGE_PREFIX + VIEWS.get(c, c)} for c in cameras}
+    return {
+        "state": state,
+        "action": action,
+        "video": video,
+        "annotation": {"human.task_description": {"original_key": TASK_KEY}},
+    }
+
+
+def _policy_obs(obs: Any, channels_first: bool = False) -> Any:
+    """The ``policy.*`` entries of a recipe observation without their prefix (the whole
+    observation when it has none: an ``env``-view policy reads the recipe's keys).
+    ``channels_first``: ``observation.images.*`` ``(B, H, W, 3)`` uint8 become ``(B, 3, H, W)``
+    float32 in ``[0, 1]``, what a LeRobot policy takes (as ``lerobot-eval`` feeds it)."""
+    if not isinstance(obs, Mapping):
+        return obs
+    mine = {k[len(POLICY_PREFIX) :]: v for k, v in obs.items() if str(k).startswith(POLICY_PREFIX)}
+    if not mine:
+        return obs
+    if channels_first:
+        import torch
+
+        for k, v in mine.items():
+            if (
+                k.startswith(IMAGE_PREFIX)
+                and torch.is_tensor(v)
+                and v.dtype == torch.uint8
+                and v.shape[-1] == 3
+            ):
+                mine[k] = v.permute(*range(v.ndim - 3), v.ndim - 1, v.ndim - 3, v.ndim - 2).float() / 255.0
+    return mine
+
+
+def _plain(name: str) -> str:
+    return name.split(".", 1)[1] if name.startswith("action.") else name
+
+
+class _RoboCasaAdapter:
+    """A policy's adapter seen in the recipe's vocabulary: it reads its ``policy.*`` observation,
+    and every candidate it returns is already the env's action (:meth:`PolicyView.to_env`), so the
+    base policy, DEAS, the H = 1 baseline and the rollouts all see one representation.
+
+    The critic's state is the recipe's ``observation.state`` (what rollouts store), never the
+    policy's own. A critic that records another action layout (``metadata["action_parts"]``) is
+    refused: it was not trained on the env actions this recipe scores. (Built on
+    :class:`~deas_vla.adapters.base.PolicyAdapter` as :data:`RoboCasaPolicyAdapter` when first
+    used, so that importing this module does not import torch.)
+    """
+
+    def __init__(self, inner: Any, view: PolicyView) -> None:
+        self.inner, self.view = inner, view
+        self.action_dim = ACTION_DIM
+        self.chunk_size = getattr(inner, "chunk_size", None)
+        self.default_execute_steps = getattr(inner, "default_execute_steps", None)
+        if view.kind == "gr00t":
+            self.check_part_order()
+
+    @property
+    def name(self) -> str:
+        return f"{self.inner.name} (RoboCasa, {self.view.kind} actions -> env)"
+
+    def check_part_order(self) -> None:
+        """The GR00T adapter concatenates parts in :data:`ACTION_PARTS` order (what ``to_env`` assumes)."""
+        keys = [_plain(k) for k in (getattr(self.inner, "action_keys", None) or [])]
+        want = [n for n, _ in ACTION_PARTS]
+        if keys != want:
+            raise DeasError(
+                f"{self.inner.name} concatenates action parts as {keys}, but the RoboCasa env action is {want}"
+            )
+
+    def _convert(self, chunks: Any) -> Any:
+        if self.view.kind == "gr00t":
+            self.check_part_order()
+        return self.view.to_env(chunks)
+
+    def _obs(self, obs: Any) -> Any:
+        return _policy_obs(obs, channels_first=self.view.kind == "lerobot")
+
+    def sample_chunks(self, obs: Any, n: int, generator: Any = None) -> Any:
+        return self._convert(self.inner.sample_chunks(self._obs(obs), n, generator))
+
+    def sample_and_embed(self, obs: Any, n: int, generator: Any = None) -> Any:
+        chunks, emb = self.inner.sample_and_embed(self._obs(obs), n, generator)
+        return self._convert(chunks), emb
+
+    def embed(self, obs: Any) -> Any:
+        return self.inner.embed(self._obs(obs))
+
+    def embedding_fingerprint(self) -> dict[str, Any] | None:
+        return self.inner.embedding_fingerprint()
+
+    def bind_critic(self, config: Any) -> None:
+        record = (getattr(config, "metadata", None) or {}).get("action_parts")
+        if record is not None:
+            names = [_plain(str(p[0])) for p in record]
+            if names != [n for n, _ in ACTION_PARTS]:
+                raise DeasError(
+                    f"the critic was trained on actions in the order {names} (critic config metadata action_parts), "
+                    f"but the RoboCasa recipe scores env actions {[n for n, _ in ACTION_PARTS]}: train it on "
+                    "`deas-vla robocasa collect` rollouts"
+                )
+
+    def state(self, obs: Any, key: str) -> Any:
+        return super().state(obs, key)  # type: ignore[misc]
+
+    def observe(self, obs: Any) -> None:
+        self.inner.observe(self._obs(obs))
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+
+_ADAPTER_CLASS: list[type] = []
+
+
+def _adapter_class() -> type:
+    if not _ADAPTER_CLASS:
+        from deas_vla.adapters.base import PolicyAdapter
+
+        _ADAPTER_CLASS.append(
+            type(PolicyAdapter)(
+                "RoboCasaPolicyAdapter", (_RoboCasaAdapter, PolicyAdapter), {"__module__": __name__}
+            )
+        )
+    return _ADAPTER_CLASS[0]
+
+
+def __getattr__(name: str) -> Any:
+    if name == "RoboCasaPolicyAdapter":
+        return _adapter_class()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 # ---- the environment ---------------------------------------------------------------------------------
+SUCCESS_CHECKS = ("step", "chunk")
+
+
 @dataclass
 class RoboCasaConfig:
-    """A RoboCasa env for collection (seen objects) or evaluation (unseen objects, one scene).
+    """A RoboCasa env for collection (seen objects / pretrain) or evaluation (unseen / target).
 
-    ``groot_keys`` adds the GR00T-style view (``video.*``, ``state.*``, the instruction) to every
-    observation, for GR00T-style policies; datasets keep only the LeRobot keys.
+    ``scene``: a 0.2 evaluation scene ``(layout, style)`` (``None``: the protocol's scenes, see
+    :func:`scene_protocol`). ``view``: what the policy reads, added under ``policy.*`` keys.
+    ``success_check``: ``step`` (every step, the episode ends at success) or ``chunk`` (every
+    ``check_every`` steps and at the horizon, OR-ed, the episode runs to the horizon).
     """
 
     task: str
     unseen_objects: bool = False
     scene: tuple[int, int] | None = None
-    camera_size: int = 128
+    camera_size: int = CAMERA_SIZE
     max_steps: int | None = None
     control_freq: int = CONTROL_FREQ
     cameras: tuple[str, ...] = CAMERAS
-    groot_keys: bool = False
+    view: PolicyView = ENV_VIEW
+    success_check: str = "step"
+    check_every: int = 16
+
+    def __post_init__(self) -> None:
+        if self.success_check not in SUCCESS_CHECKS:
+            raise DeasError(f"--success-check must be one of {SUCCESS_CHECKS}, got {self.success_check!r}")
+        if self.check_every < 1:
+            raise DeasError(f"success check interval must be >= 1, got {self.check_every}")
+        missing = [c for c in self.view.cameras if c not in self.cameras]
+        if missing:
+            raise DeasError(
+                f"the policy reads cameras {missing}, which the env does not render ({list(self.cameras)})"
+            )
 
 
 def robocasa_status(task: str = "PnPCounterToMicrowave") -> tuple[Any | None, str | None]:
@@ -290,20 +730,30 @@ def robocasa_status(task: str = "PnPCounterToMicrowave") -> tuple[Any | None, st
     return robocasa, None
 
 
+def robocasa_version() -> str:
+    import robocasa
+
+    return str(getattr(robocasa, "__version__", "1.0"))
+
+
 class RoboCasaEnv:
     """A RoboCasa kitchen task behind the same interface as :class:`~deas_vla.recipes.robosuite_env.RobosuiteEnv`
     (``reset(seed)``, ``step(a) -> (obs, reward, success, done)``, ``features()``), so the demo's
     episode loop, rollout writer and evaluation run on it unchanged."""
 
     def __init__(self, config: RoboCasaConfig, env: Any = None, version: str = "1.0") -> None:
-        """Create the task's kitchen with RoboCasa's ``create_env``, or wrap ``env``, an already made
-        robosuite env with RoboCasa's observation keys (a ``PandaOmron`` robot), for ``version``."""
+        """Create the task's kitchen with RoboCasa's ``create_env`` (scenes and objects from
+        :func:`scene_protocol`), or wrap ``env``, an already made robosuite env with RoboCasa's
+        observation keys (a ``PandaOmron`` robot), for ``version``."""
         self.config = config
+        self.raw: dict[str, np.ndarray] = {}
+        self.steps = 0
+        self.task = ""
         if env is not None:
             self.version, self.env = version, env
             self.name = env_name(config.task, version)
             self._time_limit = int(config.max_steps or horizon(config.task, version))
-            self.raw, self.steps, self.task = {}, 0, ""
+            self.create_kwargs: dict[str, Any] = {}
             return
         os.environ.setdefault("MUJOCO_GL", "egl")  # RoboCasa always renders its cameras
         robocasa, instructions = robocasa_status(config.task)
@@ -313,15 +763,27 @@ class RoboCasaEnv:
 
         self.version = str(getattr(robocasa, "__version__", "1.0"))
         self.name = env_name(config.task, self.version)
+        scenes = scene_protocol(self.version, config.unseen_objects)
+        if config.scene is not None:
+            chosen = [kw for s, kw in scenes if s == tuple(config.scene)]
+            if not chosen:
+                raise DeasError(
+                    f"scene {tuple(config.scene)} is not one of this protocol's scenes "
+                    f"{[s for s, _ in scenes]} (RoboCasa {self.version})"
+                )
+            scene_kwargs = chosen[0]
+        elif len(scenes) == 1:
+            scene_kwargs = scenes[0][1]
+        else:
+            raise DeasError(f"name one of the evaluation scenes {[s for s, _ in scenes]}")
         kwargs: dict[str, Any] = dict(
             robots=ROBOT,
             camera_names=list(config.cameras),
             camera_widths=config.camera_size,
             camera_heights=config.camera_size,
-            obj_instance_split=object_split(self.version, config.unseen_objects),
+            **scene_kwargs,
         )
-        if config.scene is not None:
-            kwargs["layout_and_style_ids"] = [tuple(config.scene)]
+        self.create_kwargs = kwargs
         try:
             self.env = create_env(self.name, **kwargs)
         except Exception as exc:  # mujoco raises plain errors when it has no GL context
@@ -331,9 +793,6 @@ class RoboCasaEnv:
                 ) from exc
             raise
         self._time_limit = int(config.max_steps or horizon(config.task, self.version))
-        self.raw: dict[str, np.ndarray] = {}
-        self.steps = 0
-        self.task = ""
 
     @property
     def time_limit(self) -> int:
@@ -346,7 +805,7 @@ class RoboCasaEnv:
     def reset(self, seed: int) -> dict[str, Any]:
         np.random.seed(int(seed) % (2**32))
         if hasattr(self.env, "rng"):
-            self.env.rng = np.random.default_rng(int(seed))
+            self.env.rng = np.random.default_rng(int(seed))  # RoboCasa draws scene and objects from it
         self.raw = self.env.reset()
         self.steps = 0
         ep_meta = getattr(self.env, "get_ep_meta", None)
@@ -359,13 +818,17 @@ class RoboCasaEnv:
             raise DeasError(f"RoboCasa {ROBOT} takes {ACTION_DIM}-dim actions, got {a.shape[0]}")
         self.raw, _, _, _ = self.env.step(a)
         self.steps += 1
-        success = bool(self.env._check_success())
-        return self.lerobot_obs(), float(success), success, success or self.steps >= self.time_limit
+        at_limit = self.steps >= self.time_limit
+        now = bool(self.env._check_success())
+        if self.config.success_check == "step":
+            success, done = now, now or at_limit
+        else:  # the DEAS evaluation's: at chunk boundaries only, run to the horizon
+            success, done = now and (self.steps % self.config.check_every == 0 or at_limit), at_limit
+        return self.lerobot_obs(), float(success), success, done
 
     def lerobot_obs(self) -> dict[str, Any]:
         obs = to_lerobot(self.raw, self.task, self.config.cameras)
-        if self.config.groot_keys:
-            obs.update(to_groot(self.raw, self.task, self.config.cameras))
+        obs.update(self.config.view.observation(self.raw, self.task))
         return obs
 
     def groot_obs(self) -> dict[str, Any]:
@@ -378,15 +841,13 @@ class RoboCasaEnv:
         self.env.close()
 
 
-def lerobot_features(cameras=CAMERAS, size: int = 128, parts=STATE_PARTS, views=VIEWS) -> dict[str, dict]:
+def lerobot_features(
+    cameras=CAMERAS, size: int = CAMERA_SIZE, parts=STATE_PARTS, views=VIEWS
+) -> dict[str, dict]:
     """LeRobot features of the rollouts the recipe writes."""
     feats: dict[str, dict] = {
         STATE_KEY: {"dtype": "float32", "shape": (sum(d for _, _, d in parts),), "names": state_names(parts)},
-        "action": {
-            "dtype": "float32",
-            "shape": (ACTION_DIM,),
-            "names": [f"{n}_{i}" for n, d in ACTION_PARTS for i in range(d)],
-        },
+        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": action_names()},
         "next.reward": {"dtype": "float32", "shape": (1,), "names": None},
         "next.success": {"dtype": "bool", "shape": (1,), "names": None},
         "next.done": {"dtype": "bool", "shape": (1,), "names": None},
@@ -403,32 +864,44 @@ def lerobot_features(cameras=CAMERAS, size: int = 128, parts=STATE_PARTS, views=
 # ---- policies from the command line ---------------------------------------------------------------------
 @dataclass
 class LoadedPolicy:
-    """A policy for the sampler plus the adapter options it needs, and a base runner for it."""
+    """A policy for the sampler plus the adapter options it needs.
+
+    ``kind``: ``lerobot`` (a ``lerobot:`` checkpoint, ``path`` its folder), ``gr00t`` (a factory's
+    GR00T-style policy) or ``callable`` (a factory's ``f(obs, n)``).
+    """
 
     policy: Any
     adapter_kwargs: dict[str, Any] = field(default_factory=dict)
     groot_actions: bool = False
+    kind: str = "callable"
+    path: str | None = None
+
+
+def _load_lerobot(path: str) -> tuple[Any, dict[str, Any]]:
+    """A LeRobot checkpoint folder's policy and its saved pre/post processors."""
+    from deas_vla.errors import require
+
+    cfg_path = Path(path) / "config.json"
+    if not cfg_path.is_file():
+        raise DeasError(
+            f"--policy lerobot:{path}: {cfg_path} not found (a LeRobot checkpoint folder is expected)"
+        )
+    factory = require("lerobot.policies.factory", "lerobot", "loading a LeRobot policy")
+    kind = json.loads(cfg_path.read_text()).get("type")
+    if not kind:
+        raise DeasError(f"{cfg_path} has no 'type' (which LeRobot policy it is)")
+    policy = factory.get_policy_class(kind).from_pretrained(path).eval()
+    pre, post = factory.make_pre_post_processors(policy.config, pretrained_path=path)
+    return policy, {"preprocessor": pre, "postprocessor": post}
 
 
 def load_policy(spec: str) -> LoadedPolicy:
     """``lerobot:<checkpoint folder>`` (any LeRobot policy, with the processors saved beside it) or
     ``<module>:<function>`` (a factory returning a policy the sampler takes, e.g. a GR00T policy)."""
     if spec.startswith("lerobot:"):
-        from deas_vla.errors import require
-
         path = spec[len("lerobot:") :]
-        cfg_path = Path(path) / "config.json"
-        if not cfg_path.is_file():
-            raise DeasError(
-                f"--policy {spec}: {cfg_path} not found (a LeRobot checkpoint folder is expected)"
-            )
-        factory = require("lerobot.policies.factory", "lerobot", "loading a LeRobot policy")
-        kind = json.loads(cfg_path.read_text()).get("type")
-        if not kind:
-            raise DeasError(f"{cfg_path} has no 'type' (which LeRobot policy it is)")
-        policy = factory.get_policy_class(kind).from_pretrained(path).eval()
-        pre, post = factory.make_pre_post_processors(policy.config, pretrained_path=path)
-        return LoadedPolicy(policy, {"preprocessor": pre, "postprocessor": post})
+        policy, kwargs = _load_lerobot(path)
+        return LoadedPolicy(policy, kwargs, kind="lerobot", path=path)
     if ":" not in spec:
         raise DeasError(f"--policy {spec!r}: expected lerobot:<checkpoint> or <module>:<function>")
     module, attr = spec.rsplit(":", 1)
@@ -437,19 +910,89 @@ def load_policy(spec: str) -> LoadedPolicy:
     except (ImportError, AttributeError) as exc:
         raise DeasError(f"--policy {spec!r}: cannot import {attr} from {module} ({exc})") from exc
     policy = fn()
-    return LoadedPolicy(policy, {}, groot_actions=callable(getattr(policy, "get_action", None)))
+    from deas_vla.adapters.gr00t import is_gr00t_policy
+
+    groot = is_gr00t_policy(policy)
+    return LoadedPolicy(policy, {}, groot_actions=groot, kind="gr00t" if groot else "callable")
+
+
+def find_modality(loaded: LoadedPolicy, given: str | None) -> tuple[dict[str, Any], str]:
+    """The ``meta/modality.json`` of a ``lerobot:`` policy's training data: ``given`` (a file or a
+    dataset folder), else beside the checkpoint, else under the dataset root its
+    ``train_config.json`` names; refused when there is none."""
+    candidates: list[Path] = []
+    if given:
+        p = Path(given)
+        candidates = [p] if p.suffix == ".json" else [p / "meta" / "modality.json", p / "modality.json"]
+    else:
+        ckpt = Path(loaded.path or ".")
+        candidates = [ckpt / "modality.json", ckpt / "meta" / "modality.json"]
+        train = ckpt / "train_config.json"
+        if train.is_file():
+            try:
+                root = (json.loads(train.read_text()).get("dataset") or {}).get("root")
+            except (ValueError, AttributeError):
+                root = None
+            if root:
+                candidates.append(Path(root) / "meta" / "modality.json")
+    for c in candidates:
+        if c.is_file():
+            try:
+                return json.loads(c.read_text()), str(c)
+            except ValueError as exc:
+                raise DeasError(f"--modality {c}: not JSON ({exc})") from exc
+    if given:
+        raise DeasError(
+            f"--modality {given}: no modality.json there (looked at {[str(c) for c in candidates]})"
+        )
+    raise DeasError(
+        f"--policy lerobot:{loaded.path}: no modality.json says the layout of the data it was trained on "
+        "(observation.state columns, image keys, action column order); pass --modality "
+        "<dataset>/meta/modality.json"
+    )
+
+
+def robocasa_adapter(loaded: LoadedPolicy, modality: str | None = None) -> Any:
+    """``loaded`` in the recipe's vocabulary (module docstring): its view and its adapter, with
+    GR00T's action parts requested in :data:`ACTION_PARTS` order."""
+    from deas_vla.adapters.factory import as_adapter
+
+    if loaded.kind == "lerobot":
+        mod, where = find_modality(loaded, modality)
+        view = lerobot_view(mod, where)
+        inner = as_adapter(loaded.policy, **loaded.adapter_kwargs)
+    elif loaded.kind == "gr00t":
+        if modality:
+            raise DeasError(
+                "--modality is for lerobot: policies; a GR00T policy's layout is its modality config"
+            )
+        view = groot_view(loaded.policy)
+        kwargs = {"action_keys": [f"action.{n}" for n, _ in ACTION_PARTS], **loaded.adapter_kwargs}
+        inner = as_adapter(loaded.policy, **kwargs)
+    else:
+        if modality:
+            raise DeasError(
+                "--modality is for lerobot: policies; a <module>:<function> callable emits env actions"
+            )
+        view = ENV_VIEW
+        inner = as_adapter(loaded.policy, **loaded.adapter_kwargs)
+    return _adapter_class()(inner, view)
 
 
 class AdapterChunkPolicy:
-    """Any sampler-compatible policy as ``f(obs, n) -> (n, H, A)`` through its adapter, reseeded per episode."""
+    """A policy as ``f(obs, n) -> (n, H, A)`` through its adapter, reseeded per episode: a
+    :class:`LoadedPolicy` (its own actions) or an adapter (a :class:`RoboCasaPolicyAdapter`: env actions)."""
 
-    def __init__(self, loaded: LoadedPolicy) -> None:
+    def __init__(self, loaded: Any) -> None:
         import torch
 
+        from deas_vla.adapters.base import PolicyAdapter
         from deas_vla.adapters.factory import as_adapter
 
-        self.adapter = as_adapter(loaded.policy, **loaded.adapter_kwargs)
-        self.groot = loaded.groot_actions
+        if isinstance(loaded, PolicyAdapter):
+            self.adapter = loaded
+        else:
+            self.adapter = as_adapter(loaded.policy, **loaded.adapter_kwargs)
         self.generator = torch.Generator().manual_seed(0)
 
     def reseed(self, seed: int) -> None:
@@ -459,8 +1002,7 @@ class AdapterChunkPolicy:
     def __call__(self, obs: dict[str, Any], n: int = 1, generator: Any = None) -> np.ndarray:
         from deas_vla.recipes.robosuite_env import as_policy_batch
 
-        chunks = self.adapter.sample_chunks(as_policy_batch(obs), n, generator or self.generator)[0].numpy()
-        return groot_action_to_env(chunks) if self.groot else chunks
+        return self.adapter.sample_chunks(as_policy_batch(obs), n, generator or self.generator)[0].numpy()
 
 
 # ---- subcommands ---------------------------------------------------------------------------------------
@@ -493,7 +1035,14 @@ class RobocasaEnvOptions:
     )
     policy: str = option("", help="lerobot:<checkpoint> or <module>:<factory>", required=True)
     output: str = option("", help="output folder", required=True)
-    camera_size: int = option(128, help="camera height and width")
+    modality: str | None = option(
+        None,
+        help="meta/modality.json (or its dataset folder) of the data a lerobot: policy was trained on "
+        "(default: beside the checkpoint or under its train_config.json dataset root)",
+    )
+    camera_size: int = option(
+        CAMERA_SIZE, help="camera height and width (256: the DEAS data and checkpoints)"
+    )
     max_steps: int | None = option(None, help="episode time limit (default: the task's horizon)")
     execute_steps: int | None = option(None, help="actions executed per chunk (default: all / H)")
     progress: bool = option(True, help="progress bars")
@@ -501,14 +1050,15 @@ class RobocasaEnvOptions:
 
 @dataclass
 class CollectConfig(RobocasaEnvOptions):
-    """``deas-vla robocasa collect``: roll a policy out on seen objects into a LeRobot dataset (resumed if it exists)."""
+    """``deas-vla robocasa collect``: roll a policy out on the collection scenes and objects (never
+    the evaluation ones) into a LeRobot dataset (resumed if it exists)."""
 
     episodes: int = option(300, help="rollouts (300, as in the paper)")
 
 
 @dataclass
 class EvaluateConfig(RobocasaEnvOptions):
-    """``deas-vla robocasa evaluate``: base vs DEAS best-of-N on unseen objects, 5 scenes x 3 seeds."""
+    """``deas-vla robocasa evaluate``: base vs DEAS best-of-N on the evaluation scenes and unseen objects."""
 
     critic: str = option("", help="critic folder from train-critic", required=True)
     critic_h1: str | None = option(None, help="optional H=1 critic for the IQL-style baseline")
@@ -516,6 +1066,12 @@ class EvaluateConfig(RobocasaEnvOptions):
     seeds: int = option(3, help="seed groups")
     n: int = option(10, help="candidates per decision")
     temperature: float = option(1.0, help="softmax temperature")
+    success_check: str = option(
+        "step",
+        help="step: success checked every step, the episode ends at it; chunk: the DEAS evaluation's, checked "
+        "at chunk boundaries (every --execute-steps or H steps) and OR-ed, episodes run to the horizon",
+        choices=SUCCESS_CHECKS,
+    )
 
 
 def _cmd_tasks(cfg: TasksConfig) -> int:
@@ -530,13 +1086,11 @@ def _cmd_check(cfg: CheckConfig) -> int:
     find_task(cfg.task)
     if rc := _status_or_exit(cfg.task):
         return rc
-    import robocasa
-
-    version = str(getattr(robocasa, "__version__", "?"))
+    version = robocasa_version()
     print(
         f"robocasa {version}: task {cfg.task} -> env {env_name(cfg.task, version)}, horizon "
-        f"{horizon(cfg.task, version)}, collection objects '{object_split(version, False)}', "
-        f"evaluation objects '{object_split(version, True)}'"
+        f"{horizon(cfg.task, version)}\n  collection: {protocol_text(version, False)}\n"
+        f"  evaluation: {protocol_text(version, True)}"
     )
     return 0
 
@@ -545,24 +1099,43 @@ def _cmd_collect(cfg: CollectConfig) -> int:
     find_task(cfg.task)
     if rc := _status_or_exit(cfg.task):
         return rc
+    return collect_robocasa(cfg)
+
+
+def collect_robocasa(cfg: CollectConfig) -> int:
+    """Roll the policy out on the collection protocol's scenes and objects (:func:`scene_protocol`),
+    success checked every step (terminal at the first), and write the rollouts' ``meta/modality.json``."""
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
 
+    version = robocasa_version()
+    env_name(cfg.task, version)
+    adapter = robocasa_adapter(load_policy(cfg.policy), cfg.modality)
     env = RoboCasaEnv(
         RoboCasaConfig(
-            task=cfg.task, unseen_objects=False, camera_size=cfg.camera_size, max_steps=cfg.max_steps
+            task=cfg.task,
+            unseen_objects=False,
+            camera_size=cfg.camera_size,
+            max_steps=cfg.max_steps,
+            view=adapter.view,
         )
     )
-    policy = AdapterChunkPolicy(load_policy(cfg.policy))
-    res = collect(
-        env,
-        ChunkPolicyRunner(policy, execute_steps=cfg.execute_steps),
-        cfg.output,
-        cfg.episodes,
-        split="collect",
-        policy_name=cfg.policy,
-        repo_id=f"deas-vla/robocasa-{cfg.task}",
-        progress=cfg.progress,
-        episode_seeds=collection_plan(cfg.episodes),
+    print(f"collection scenes: {protocol_text(version, False)}")
+    try:
+        res = collect(
+            env,
+            ChunkPolicyRunner(AdapterChunkPolicy(adapter), execute_steps=cfg.execute_steps),
+            cfg.output,
+            cfg.episodes,
+            split="collect",
+            policy_name=cfg.policy,
+            repo_id=f"deas-vla/robocasa-{cfg.task}",
+            progress=cfg.progress,
+            episode_seeds=collection_plan(cfg.episodes),
+        )
+    finally:
+        env.close()
+    (Path(res.root) / "meta" / "modality.json").write_text(
+        json.dumps(rollout_modality(env.config.cameras), indent=2)
     )
     print(f"{res.num_episodes} episodes in {res.root} (success rate {res.success_rate:.1%})")
     return 0
@@ -575,9 +1148,19 @@ def _cmd_evaluate(cfg: EvaluateConfig) -> int:
     return evaluate_robocasa(cfg)
 
 
+def success_text(mode: str, every: int) -> str:
+    if mode == "step":
+        return "checked after every step, the episode ends at the first success"
+    return (
+        f"checked at chunk boundaries (every {every} steps and at the horizon) and OR-ed over the episode, "
+        "which runs to the horizon (the public DEAS evaluation's counting)"
+    )
+
+
 def evaluate_robocasa(cfg: EvaluateConfig) -> int:
-    """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on unseen objects over the evaluation plan;
-    the methods are entries of :data:`deas_vla.recipes.evaluate.METHODS`."""
+    """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on the evaluation protocol's scenes and
+    objects; the methods are entries of :data:`deas_vla.recipes.evaluate.METHODS`, and all of them
+    score and execute the env's actions (:class:`RoboCasaPolicyAdapter`)."""
     from deas_vla import Critic
     from deas_vla.recipes.evaluate import (
         MethodInputs,
@@ -590,13 +1173,10 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     )
     from deas_vla.recipes.report import format_table, write_report
 
-    loaded = load_policy(cfg.policy)
-    policy = PolicyHandle(
-        chunk=AdapterChunkPolicy(loaded),
-        sampler_policy=loaded.policy,
-        adapter_kwargs=loaded.adapter_kwargs,
-        postprocess=groot_action_to_env if loaded.groot_actions else None,
-    )
+    version = robocasa_version()
+    name = env_name(cfg.task, version)
+    adapter = robocasa_adapter(load_policy(cfg.policy), cfg.modality)
+    policy = PolicyHandle(chunk=AdapterChunkPolicy(adapter), sampler_policy=adapter)
     critics = {"deas": Critic.from_pretrained(cfg.critic)}
     names = ["base", "deas-greedy", "deas-softmax"]
     if cfg.critic_h1:
@@ -612,9 +1192,11 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
         encoder_for=_encoder_for,
     )
     runners = build_runners(methods, inputs)
-    plan = eval_plan(cfg.episodes, cfg.seeds)
+    every = int(cfg.execute_steps or critics["deas"].config.horizon)
+    protocol = scene_protocol(version, evaluation=True)
+    plan = eval_plan(cfg.episodes, cfg.seeds, scenes=[s for s, _ in protocol])
     results = {m.name: new_result(m, cfg.n) for m in methods}
-    for scene in sorted({t.scene for t in plan}):
+    for scene, _ in protocol:
         env = RoboCasaEnv(
             RoboCasaConfig(
                 task=cfg.task,
@@ -622,32 +1204,46 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
                 scene=scene,
                 camera_size=cfg.camera_size,
                 max_steps=cfg.max_steps,
+                view=adapter.view,
+                success_check=cfg.success_check,
+                check_every=every,
             )
         )
         trial_seeds = [t.seed for t in plan if t.scene == scene]
-        for name, runner in runners.items():
-            r, _ = evaluate_method(env, runner, f"{name} scene {scene}", trial_seeds, progress=cfg.progress)
-            results[name].seeds += r.seeds
-            results[name].successes += r.successes
-            results[name].lengths += r.lengths
-            results[name].seconds += r.seconds
-        env.close()
-    for name, runner in runners.items():
-        decision_stats(results[name], getattr(runner, "decisions", []))
+        try:
+            for mname, runner in runners.items():
+                label = f"{mname} scene {scene}" if scene is not None else mname
+                r, _ = evaluate_method(env, runner, label, trial_seeds, progress=cfg.progress)
+                results[mname].seeds += r.seeds
+                results[mname].successes += r.successes
+                results[mname].lengths += r.lengths
+                results[mname].seconds += r.seconds
+        finally:
+            env.close()
+    for mname, runner in runners.items():
+        decision_stats(results[mname], getattr(runner, "decisions", []))
     ordered = list(results.values())
+    title = f"RoboCasa {cfg.task} (robocasa {version}, env {name}): base vs value-guided sampling"
     meta = {
-        "title": f"RoboCasa {cfg.task}: base vs value-guided sampling",
+        "title": title,
+        "success counting": f"{cfg.success_check}: {success_text(cfg.success_check, every)}",
+        "scenes": f"{protocol_text(version, True)}; collection: {protocol_text(version, False)}",
         "policy": cfg.policy,
         "critic": cfg.critic,
         "methods": "; ".join(f"{m.name} ({m.cost(cfg.n)}x): {m.description}" for m in methods),
-        "evaluation": f"{len(plan)} episodes: {cfg.episodes} per seed group x {cfg.seeds} groups over scenes "
-        f"{list(EVAL_SCENES)}, unseen objects",
+        "evaluation": f"{len(plan)} episodes: {cfg.episodes} per seed group x {cfg.seeds} groups, "
+        f"horizon {max_steps_text(cfg, version)}, cameras {cfg.camera_size} px",
         "selection": f"N={cfg.n}, softmax temperature {cfg.temperature}",
     }
     paths = write_report(cfg.output, ordered, meta)
-    print(format_table(ordered, title=meta["title"]))
+    header = "\n".join([title, f"success counting: {meta['success counting']}", f"scenes: {meta['scenes']}"])
+    print(format_table(ordered, title=header))
     print(f"report: {paths['report']}")
     return 0
+
+
+def max_steps_text(cfg: RobocasaEnvOptions, version: str) -> str:
+    return f"{cfg.max_steps} steps (--max-steps)" if cfg.max_steps else f"{horizon(cfg.task, version)} steps"
 
 
 def _encoder_for(critic: Any) -> Any:
@@ -670,12 +1266,12 @@ COMMANDS = [
         "robocasa collect",
         CollectConfig,
         _cmd_collect,
-        help="roll a policy out on seen objects into a LeRobot dataset",
+        help="roll a policy out on the collection scenes and seen objects into a LeRobot dataset",
     ),
     Command(
         "robocasa evaluate",
         EvaluateConfig,
         _cmd_evaluate,
-        help="base vs DEAS best-of-N on unseen objects, 5 scenes x 3 seeds",
+        help="base vs DEAS best-of-N on the evaluation scenes and unseen objects, 3 seed groups",
     ),
 ]
