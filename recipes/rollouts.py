@@ -184,6 +184,7 @@ def collect(
     progress: bool = True,
     desc: str | None = None,
     episode_seeds: Sequence[int] | None = None,
+    episode_source: Callable[[Sequence[int]], Iterable[Episode]] | None = None,
 ) -> CollectResult:
     """Roll ``policy`` out for ``num_episodes`` episodes on ``env`` and write them at ``root``.
 
@@ -192,6 +193,9 @@ def collect(
     is rolled back first. Anything else at ``root`` is refused unless ``overwrite``. Returns the
     outcomes of every episode in the dataset. Episode ``i`` uses ``episode_seeds[i]``, by default
     ``seeds(split, num_episodes, task)`` of :mod:`~deas_vla.recipes.robosuite_env`.
+    ``episode_source(seeds)``, when given, yields the episodes of ``seeds`` in order instead of
+    running ``policy`` here (e.g. on Ray workers: :func:`deas_vla.recipes.parallel.episode_source`);
+    they are still written here, by this one process.
     """
     lerobot_ds = require(
         "lerobot.datasets.lerobot_dataset", "lerobot", "writing rollouts as a LeRobot dataset"
@@ -254,9 +258,16 @@ def collect(
     )
     bars_were_on = datasets.is_progress_bar_enabled()
     ds = None
+
+    def run_here(todo: Sequence[int]) -> Iterator[Episode]:
+        for seed in todo:
+            policy.reset(seed)
+            yield run_episode(env, policy, seed)
+
+    episodes = (episode_source or run_here)(ep_seeds[start:num_episodes])
     try:
         with _sigterm_as_interrupt():
-            for i in range(start, num_episodes):
+            for i, ep in zip(range(start, num_episodes), episodes, strict=False):
                 if ds is None:
                     if not root.exists():
                         ds = lerobot_ds.LeRobotDataset.create(
@@ -270,8 +281,8 @@ def collect(
                         _commit(root, record)
                     else:
                         ds = lerobot_ds.LeRobotDataset.resume(repo_id, root=root, video_backend="pyav")
-                policy.reset(ep_seeds[i])
-                ep = run_episode(env, policy, ep_seeds[i])
+                if ep.seed != ep_seeds[i]:
+                    raise DeasError(f"episode {i}: got seed {ep.seed}, expected {ep_seeds[i]}")
                 for frame in episode_frames(ep, features):
                     ds.add_frame(frame)
                 datasets.disable_progress_bars()  # one "Map" bar per episode otherwise (lerobot re-enables them)
@@ -295,6 +306,7 @@ def collect(
             _commit(root, record)
         raise
     finally:
+        getattr(episodes, "close", lambda: None)()
         bar.close()
         if bars_were_on:
             datasets.enable_progress_bars()
