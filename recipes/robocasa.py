@@ -1197,6 +1197,9 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     plan = eval_plan(cfg.episodes, cfg.seeds, scenes=[s for s, _ in protocol])
     results = {m.name: new_result(m, cfg.n) for m in methods}
     for scene, _ in protocol:
+        trial_seeds = [t.seed for t in plan if t.scene == scene]
+        if not trial_seeds:  # fewer episodes than scenes
+            continue
         env = RoboCasaEnv(
             RoboCasaConfig(
                 task=cfg.task,
@@ -1209,7 +1212,6 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
                 check_every=every,
             )
         )
-        trial_seeds = [t.seed for t in plan if t.scene == scene]
         try:
             for mname, runner in runners.items():
                 label = f"{mname} scene {scene}" if scene is not None else mname

@@ -374,6 +374,13 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
 
     mod = dbl.install(monkeypatch, tmp_path, version)
     created = mod.utils.env_utils.created
+    assert main(["robocasa", "check", "--task", "PnPCounterToMicrowave"]) == 0
+    said = capsys.readouterr().out
+    assert (
+        f"robocasa {version}: task PnPCounterToMicrowave -> env {rc.env_name('PnPCounterToMicrowave', version)}"
+        in said
+    )
+    assert ("split 'pretrain'" if version == V10 else "styles [0, 3, 5, 6, 7, 8, 11]") in said
     spec = "tests.fixtures.robocasa_double:make_groot_client"
     out = tmp_path / "rollouts"
     common = [
@@ -412,6 +419,8 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
         assert "scenes: RoboCasa 1.0.1: split 'target'" in text and created[-1][1]["split"] == "target"
     else:
         assert "the 5 evaluation scenes" in text and created[-1][1]["obj_instance_split"] == "B"
+        # 2 episodes over 5 scenes: only the scenes with trials get an env
+        assert [kw["layout_and_style_ids"] for _, kw, _ in created[-2:]] == [[(1, 1)], [(2, 2)]]
     for label in ("base policy", "DEAS best-of-N (greedy)", "DEAS softmax-of-N", "H=1 critic"):
         assert label in text
     rec = json.loads((report / "results.json").read_text())
