@@ -1,23 +1,102 @@
-"""Evaluate several methods on the same seeds in a pool of worker processes.
+"""Evaluate several methods on the same seeds, and collect rollouts, on a process pool or on Ray.
 
 Each worker builds the env and one runner per method once (``build(arg)``, a top-level function
-so it can be sent to a spawned process), then runs jobs of a few seeds of one method. Results are
-put back in seed order, so the outcome does not depend on the number of workers. The reference
-method's episodes are kept to trace ``V(s_t)`` along them with a critic ``build`` names.
+so it can be sent to a spawned process or a Ray worker), then runs jobs: a block of a few seeds
+of one method, returning their records (outcome, length, decision statistics, V traces). Results
+are put back in seed order, so the outcome depends neither on the number of workers nor on the
+executor. The reference method's episodes are kept to trace ``V(s_t)`` along them with a critic
+``build`` names.
+
+Executors (:class:`ExecutorOptions`, three flags a recipe config inherits)::
+
+    --executor local                 a pool of ``workers`` spawned processes (the default; 1: this process)
+    --executor ray [--ray-address A] one Ray actor per worker: A = auto (the running cluster),
+                                     host:port or ray://host:port; no address: a local Ray instance
+    --gpus-per-worker G              GPUs each Ray worker asks for (VLA evaluation); 0 on CPU
+
+API for a recipe (the demo does exactly this; RoboCasa wires it the same way)::
+
+    @dataclass
+    class MyConfig(ExecutorOptions):              # adds --executor, --ray-address, --gpus-per-worker
+        workers: int = option(2, help="evaluation processes")
+        ...
+
+    results, traces, ok = evaluate_all(build_workbench, cfg, methods, seeds, n,
+                                       workers=cfg.workers, threads=cfg.threads, executor=cfg)
+    col = collect(env, runner, root, episodes, ...,
+                  episode_source=episode_source(cfg, make_env, runner, workers=cfg.workers))
+
+``build_workbench(cfg) -> Workbench`` runs in every worker. ``episode_source`` returns ``None``
+for the local executor (``collect`` runs the episodes itself, as before) and, for Ray, a function
+``seeds -> iterator of Episode`` in seed order: the episodes run on Ray workers (``make_env()``
+and a pickled copy of the policy, reseeded per episode, as ``collect`` does) and ``collect``
+writes the LeRobot dataset from the driver (one writer), so resume-after-interrupt is unchanged.
+
+On Ray, a worker that dies mid-block (a crash, an OOM kill, a lost node) is replaced and its
+block is run again from its first seed; a block's records are only kept when the whole block
+returns, so nothing is counted twice. The rerun is stated in the log; a block whose worker dies
+:data:`MAX_TRIES` times is an error. An exception raised by the env or the policy in a worker is
+raised as is. A Ray address that does not answer is one error before any work. Importing this
+module does not import ray.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import socket
+import sys
+import time
+from collections import deque
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
+from deas_vla.config import option
+from deas_vla.errors import DeasError, require
 from deas_vla.recipes.evaluate import Method, decision_stats, evaluate_method, new_result, value_traces
 from deas_vla.recipes.stats import MethodResult
 
+EXECUTORS = ("local", "ray")
+#: a block whose Ray worker dies this many times stops the run
+MAX_TRIES = 3
 
+
+@dataclass
+class ExecutorOptions:
+    """Where rollouts and evaluation episodes run; a recipe's config inherits these three flags."""
+
+    executor: str = option(
+        "local",
+        help="where episodes run: local (a process pool of --workers) or ray (one Ray actor per worker)",
+        choices=EXECUTORS,
+    )
+    ray_address: str | None = option(
+        None,
+        help="Ray cluster for --executor ray: auto (the running one), host:port or ray://host:port "
+        "(default: start a local Ray instance)",
+    )
+    gpus_per_worker: float = option(0.0, help="GPUs each Ray worker asks for (VLA evaluation); 0 on CPU")
+
+    def __post_init__(self) -> None:
+        self.check_executor()
+
+    def check_executor(self) -> None:
+        """Refuse a bad combination with one message."""
+        if self.executor not in EXECUTORS:
+            raise DeasError(f"unknown --executor {self.executor!r}; valid: {', '.join(EXECUTORS)}")
+        if self.gpus_per_worker < 0:
+            raise DeasError(f"--gpus-per-worker must be >= 0, got {self.gpus_per_worker}")
+        if self.executor != "ray" and (self.ray_address is not None or self.gpus_per_worker):
+            raise DeasError("--ray-address and --gpus-per-worker need --executor ray")
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ---- the work one worker does ---------------------------------------------------------------------
 @dataclass
 class Workbench:
     """What a worker evaluates with: the env, a runner per method name, and the critic (plus its
@@ -32,7 +111,7 @@ class Workbench:
 _WORKER: dict[str, Any] = {}
 
 
-def _init(build: Callable[[Any], Workbench], arg: Any, threads: int) -> None:
+def _init(build: Callable[[Any], Any], arg: Any, threads: int) -> None:
     import torch
 
     torch.set_num_threads(threads)
@@ -56,6 +135,183 @@ def _run(job: tuple[str, tuple[int, ...], bool]) -> dict[str, Any]:
     }
 
 
+def _collector(make: tuple[Callable[[], Any], Any]) -> tuple[Any, Any]:
+    make_env, policy = make
+    return make_env(), policy
+
+
+def _run_episodes(seeds: tuple[int, ...]) -> list[Any]:
+    """The episodes of ``seeds`` with the worker's (env, policy), each policy reseeded first (as ``collect`` does)."""
+    from deas_vla.recipes.robosuite_env import run_episode
+
+    env, policy = _WORKER["bench"]
+    out = []
+    for seed in seeds:
+        policy.reset(int(seed))
+        out.append(run_episode(env, policy, int(seed)))
+    return out
+
+
+# ---- Ray ------------------------------------------------------------------------------------------
+def _ray_errors(ray: Any) -> tuple[type[BaseException], ...]:
+    """The Ray exceptions that mean the worker (not the code it ran) is gone."""
+    names = ("RayActorError", "WorkerCrashedError", "OutOfMemoryError", "NodeDiedError", "ObjectLostError")
+    return tuple(getattr(ray.exceptions, n) for n in names if hasattr(ray.exceptions, n))
+
+
+def _check_address(address: str) -> None:
+    """DeasError unless the Ray cluster at ``address`` (``auto``, ``host:port``) answers on TCP
+    within 5 s (``ray.init`` itself retries a dead address for minutes)."""
+    if address.startswith("ray://"):
+        target = address[len("ray://") :]
+    else:
+        try:
+            from ray._private.services import canonicalize_bootstrap_address_or_die
+
+            target = canonicalize_bootstrap_address_or_die(address)
+        except ConnectionError as exc:
+            raise DeasError(
+                f"--ray-address {address}: {str(exc).splitlines()[0]} (start one with `ray start --head`, "
+                "or leave --ray-address out to start a local Ray instance)"
+            ) from None
+        except ImportError:  # a Ray without that helper: check host:port ourselves
+            target = address
+    host, _, port = target.rpartition(":")
+    if not host or not port.isdigit():
+        raise DeasError(f"--ray-address {address}: expected auto, host:port or ray://host:port")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=5):
+            pass
+    except OSError as exc:
+        raise DeasError(
+            f"--ray-address {address}: no Ray cluster answers at {host}:{port} ({exc.strerror or exc}); "
+            "start one with `ray start --head`, or leave --ray-address out to start a local Ray instance"
+        ) from None
+
+
+@contextmanager
+def ray_session(options: ExecutorOptions) -> Iterator[Any]:
+    """The ``ray`` module, connected: to ``options.ray_address``, to the instance this process
+    already started (``ray.init`` before), or to a local instance started here (and shut down after)."""
+    ray = require("ray", "ray", "--executor ray")
+    if ray.is_initialized():
+        yield ray
+        return
+    address = options.ray_address
+    if address:
+        _check_address(address)
+    try:
+        ray.init(address=address or None, include_dashboard=False, logging_level="ERROR", log_to_driver=True)
+    except (ConnectionError, RuntimeError, TimeoutError, ValueError) as exc:
+        raise DeasError(
+            f"cannot start or reach Ray (--ray-address {address}): {str(exc).splitlines()[0]}"
+        ) from None
+    try:
+        yield ray
+    finally:
+        ray.shutdown()
+
+
+def _worker_count(ray: Any, workers: int, cpus: float, gpus: float) -> int:
+    """How many workers of ``cpus`` + ``gpus`` the cluster can hold at once (at most ``workers``)."""
+    have = ray.cluster_resources()
+    fits = [workers, int(have.get("CPU", 0) // cpus) if cpus else workers]
+    if gpus:
+        if have.get("GPU", 0) < gpus:
+            raise DeasError(
+                f"--gpus-per-worker {gpus:g}: the Ray cluster has {have.get('GPU', 0):g} GPU(s); lower it "
+                "(0 on CPU) or add GPU nodes"
+            )
+        fits.append(int(have["GPU"] // gpus))
+    n = max(1, min(fits))
+    if n < workers:
+        _say(f"ray: the cluster holds {n} worker(s) of {cpus:g} CPU + {gpus:g} GPU at once, not {workers}")
+    return n
+
+
+def ray_imap(
+    options: ExecutorOptions,
+    build: Callable[[Any], Any],
+    arg: Any,
+    fn: Callable[[Any], Any],
+    jobs: Sequence[Any],
+    workers: int,
+    threads: int = 1,
+    describe: Callable[[Any], str] = str,
+) -> Iterator[tuple[int, Any]]:
+    """``(i, fn(jobs[i]))`` as each job finishes, on ``workers`` Ray actors that each ran
+    ``build(arg)`` once (with ``threads`` torch threads). A job whose actor dies is rerun from the
+    start on a new actor (said in the log, :data:`MAX_TRIES` tries), so each job is yielded once.
+    Closing the iterator (or an interrupt) cancels what is running and stops the actors."""
+    with ray_session(options) as ray:
+        lost = _ray_errors(ray)
+        cpus, gpus = float(threads), float(options.gpus_per_worker)
+
+        @ray.remote(num_cpus=cpus, num_gpus=gpus, max_restarts=0)
+        class Worker:
+            def __init__(self) -> None:
+                self.ready = False
+
+            def call(self, job: Any) -> Any:
+                if not self.ready:  # built in the first call: its errors come back as the job's
+                    _init(build, arg, threads)
+                    self.ready = True
+                return fn(job)
+
+        n = min(len(jobs), _worker_count(ray, workers, cpus, gpus))
+        actors = [Worker.remote() for _ in range(n)]
+        todo = deque(range(len(jobs)))
+        tries = [0] * len(jobs)
+        running: dict[Any, tuple[int, int]] = {}
+
+        def submit(a: int) -> None:
+            if todo:
+                j = todo.popleft()
+                tries[j] += 1
+                running[actors[a].call.remote(jobs[j])] = (a, j)
+
+        try:
+            for a in range(n):
+                submit(a)
+            while running:
+                [ref], _ = ray.wait(list(running), num_returns=1)
+                a, j = running.pop(ref)
+                try:
+                    out = ray.get(ref)
+                except lost as exc:
+                    reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+                    if tries[j] >= MAX_TRIES:
+                        raise DeasError(
+                            f"ray: the worker running {describe(jobs[j])} died {tries[j]} times; giving up "
+                            f"(last: {type(exc).__name__}: {reason[:200]})"
+                        ) from None
+                    _say(
+                        f"ray: the worker running {describe(jobs[j])} died ({type(exc).__name__}); "
+                        f"rerunning those seeds on a new worker (try {tries[j] + 1} of {MAX_TRIES})"
+                    )
+                    ray.kill(actors[a])
+                    actors[a] = Worker.remote()
+                    todo.appendleft(j)
+                    submit(a)
+                    continue
+                except ray.exceptions.RayTaskError as exc:  # the env or policy raised: raise it as is
+                    cause = getattr(exc, "cause", None)
+                    raise (cause if isinstance(cause, BaseException) else exc) from None
+                submit(a)
+                yield j, out
+        finally:
+            for ref in running:
+                ray.cancel(ref, force=True)
+            for actor in actors:
+                ray.kill(actor)
+
+
+# ---- evaluation -----------------------------------------------------------------------------------
+def _describe(job: tuple[str, tuple[int, ...], bool]) -> str:
+    method, seeds, _ = job
+    return f"{method} seeds {seeds[0]}..{seeds[-1]}" if len(seeds) > 1 else f"{method} seed {seeds[0]}"
+
+
 def evaluate_all(
     build: Callable[[Any], Workbench],
     arg: Any,
@@ -66,12 +322,12 @@ def evaluate_all(
     threads: int = 1,
     progress: bool = True,
     reference: str = "base",
+    executor: ExecutorOptions | None = None,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool]]:
-    """Every method on ``seeds`` in ``workers`` processes (1: in this one). Returns the results in
-    ``methods`` order, the V traces along the reference method's episodes and their outcomes."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
-
+    """Every method on ``seeds`` in ``workers`` processes (local executor, 1: in this one) or Ray
+    actors (``executor.executor == "ray"``). Returns the results in ``methods`` order, the V traces
+    along the reference method's episodes and their outcomes; identical for every executor and
+    worker count."""
     from tqdm.auto import tqdm
 
     seeds = [int(s) for s in seeds]
@@ -88,12 +344,21 @@ def evaluate_all(
         leave=False,
     )
     outs: list[dict[str, Any]] = []
-    if workers == 1:
+    if executor is not None and executor.executor == "ray":
+        by_job: dict[int, dict[str, Any]] = {}
+        for j, out in ray_imap(executor, build, arg, _run, jobs, workers, threads, describe=_describe):
+            by_job[j] = out
+            bar.update(len(jobs[j][1]))
+        outs = [by_job[j] for j in range(len(jobs))]
+    elif workers == 1:
         _init(build, arg, threads)
         for job in jobs:
             outs.append(_run(job))
             bar.update(len(job[1]))
     else:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
         with ProcessPoolExecutor(
             workers, mp_context=get_context("spawn"), initializer=_init, initargs=(build, arg, threads)
         ) as pool:
@@ -101,6 +366,13 @@ def evaluate_all(
                 outs.append(out)
                 bar.update(len(job[1]))
     bar.close()
+    return merge_results(methods, seeds, n, outs, reference)
+
+
+def merge_results(
+    methods: Sequence[Method], seeds: Sequence[int], n: int, outs: Sequence[dict[str, Any]], reference: str
+) -> tuple[list[MethodResult], list[np.ndarray], list[bool]]:
+    """The per-method results from the job records ``outs`` (in job order, i.e. seed order)."""
     results: list[MethodResult] = []
     traces: list[np.ndarray] = []
     trace_success: list[bool] = []
@@ -110,6 +382,8 @@ def evaluate_all(
         r.seeds = list(seeds)
         r.successes = [s for o in mine for s in o["successes"]]
         r.lengths = [k for o in mine for k in o["lengths"]]
+        if len(r.successes) != len(seeds):  # a block counted twice or lost: never silently
+            raise DeasError(f"{m.name}: {len(r.successes)} outcomes for {len(seeds)} seeds")
         r.seconds = sum(o["seconds"] for o in mine)
         decision_stats(r, [d for o in mine for d in o["decisions"]])
         if m.name == reference:
@@ -117,3 +391,75 @@ def evaluate_all(
             trace_success = list(r.successes) if traces else []
         results.append(r)
     return results, traces, trace_success
+
+
+# ---- collection -----------------------------------------------------------------------------------
+def episode_source(
+    options: ExecutorOptions,
+    make_env: Callable[[], Any],
+    policy: Any,
+    workers: int = 2,
+    threads: int = 1,
+    block: int = 2,
+) -> Callable[[Sequence[int]], Iterator[Any]] | None:
+    """For ``collect(..., episode_source=...)``: ``None`` with the local executor; with Ray, a
+    function ``seeds -> iterator of Episode`` in seed order. ``make_env()`` (e.g.
+    ``functools.partial(RobosuiteEnv, env.config)``) and ``policy`` (an ``EpisodePolicy``,
+    pickled) are sent to each of ``workers`` Ray actors, which run blocks of ``block`` seeds;
+    the driver receives whole episodes and writes them itself."""
+    if options.executor != "ray":
+        return None
+
+    def source(seeds: Sequence[int]) -> Iterator[Any]:
+        seeds = [int(s) for s in seeds]
+        blocks = [tuple(seeds[i : i + block]) for i in range(0, len(seeds), block)]
+        held: dict[int, list[Any]] = {}
+        nxt = 0
+        run = ray_imap(
+            options,
+            _collector,
+            (make_env, policy),
+            _run_episodes,
+            blocks,
+            workers,
+            threads,
+            describe=lambda b: f"collection seeds {b[0]}..{b[-1]}",
+        )
+        try:
+            for j, episodes in run:
+                held[j] = episodes
+                while nxt in held:  # in seed order, whatever order the blocks finish in
+                    yield from held.pop(nxt)
+                    nxt += 1
+        finally:
+            run.close()
+
+    return source
+
+
+def measure_ray_overhead(options: ExecutorOptions, calls: int = 200) -> dict[str, float]:
+    """Seconds per no-op Ray round trip: a task, and a call of a ready actor (for the benchmark)."""
+    with ray_session(options) as ray:
+
+        @ray.remote(num_cpus=1)
+        def noop(x: Any) -> Any:
+            return x
+
+        @ray.remote(num_cpus=1)
+        class Echo:
+            def call(self, x: Any) -> Any:
+                return x
+
+        ray.get(noop.remote(0))
+        t0 = time.perf_counter()
+        for i in range(calls):
+            ray.get(noop.remote(i))
+        task = (time.perf_counter() - t0) / calls
+        echo = Echo.remote()
+        ray.get(echo.call.remote(0))
+        t0 = time.perf_counter()
+        for i in range(calls):
+            ray.get(echo.call.remote(i))
+        actor = (time.perf_counter() - t0) / calls
+        ray.kill(echo)
+    return {"task_s": task, "actor_call_s": actor}
