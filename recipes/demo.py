@@ -32,6 +32,7 @@ from typing import Any
 from deas_vla.config import Command, command_line, option
 from deas_vla.errors import DeasError
 from deas_vla.recipes.evaluate import METHODS, Method, select_methods
+from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, TASKS, EnvConfig, RobosuiteEnv, seeds
 
 POLICIES = ("scripted", "diffusion")
@@ -43,7 +44,7 @@ CRITIC_LABELS = {"deas": "DEAS critic", "h1": "H=1 critic", "qc": "QC critic"}
 
 
 @dataclass
-class DemoConfig:
+class DemoConfig(ExecutorOptions):
     """Settings of one demo run; ``None`` fields take the ``--quick`` or full preset."""
 
     task: str = option("Lift", help="robosuite task", choices=TASKS)
@@ -241,10 +242,12 @@ def train_stage_critic(cfg: DemoConfig, dataset: Path, name: str, policy: Any = 
 # ---- orchestration --------------------------------------------------------------------------------
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage of the demo; returns the report paths, the table and the timings."""
+    from functools import partial
+
     import torch
 
     from deas_vla.recipes.diffusion import train_diffusion_bc
-    from deas_vla.recipes.parallel import evaluate_all
+    from deas_vla.recipes.parallel import episode_source, evaluate_all
     from deas_vla.recipes.report import format_table, write_report
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
     from deas_vla.recipes.scripted import ScriptedPolicy
@@ -289,15 +292,19 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     data = run / "rollouts"
+    runner = ChunkPolicyRunner(policy)
     col = collect(
         env,
-        ChunkPolicyRunner(policy),
+        runner,
         data,
         cfg.episodes,
         split="collect",
         policy_name=cfg.policy,
         progress=cfg.progress,
         desc=f"collect rollouts ({cfg.policy})",
+        episode_source=episode_source(
+            cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
+        ),
     )
     timer.done("collect rollouts", t0, reused=col.resumed_from >= cfg.episodes)
 
@@ -323,6 +330,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         workers=cfg.workers,
         threads=cfg.threads,
         progress=cfg.progress,
+        executor=cfg,
     )
     timer.done("evaluate", t0)
 
