@@ -374,21 +374,28 @@ class PolicyView:
     def cameras(self) -> tuple[str, ...]:
         return tuple(cam for cam, _ in self.videos)
 
-    def observation(self, raw: Mapping[str, np.ndarray], task: str) -> dict[str, Any]:
-        """What the policy reads, under ``policy.*`` keys (empty for ``env``)."""
+    def observation(
+        self, raw: Mapping[str, np.ndarray], task: str, images: Mapping[str, np.ndarray] | None = None
+    ) -> dict[str, Any]:
+        """What the policy reads, under ``policy.*`` keys (empty for ``env``). ``images``: upright
+        frames by camera already made (shared, not copied: episodes keep every observation)."""
         if self.kind == "env":
             return {}
+
+        def image(cam: str) -> np.ndarray:
+            return images[cam] if images is not None and cam in images else _image(raw, cam)
+
         out: dict[str, Any] = {}
         if self.kind == "gr00t":
             for name, key, dim in self.states:
                 out[f"state.{name}"] = _raw(raw, key, dim)[None]
             for cam, key in self.videos:
-                out[key] = _image(raw, cam)[None]
+                out[key] = image(cam)[None]
             out[self.language_key] = [task]
         else:
             out[STATE_KEY] = np.concatenate([_raw(raw, key, dim) for _, key, dim in self.states])
             for cam, key in self.videos:
-                out[key] = _image(raw, cam)
+                out[key] = image(cam)
             out[self.language_key] = task
         return {POLICY_PREFIX + k: v for k, v in out.items()}
 
@@ -828,7 +835,8 @@ class RoboCasaEnv:
 
     def lerobot_obs(self) -> dict[str, Any]:
         obs = to_lerobot(self.raw, self.task, self.config.cameras)
-        obs.update(self.config.view.observation(self.raw, self.task))
+        images = {cam: obs[IMAGE_PREFIX + VIEWS.get(cam, cam)] for cam in self.config.cameras}
+        obs.update(self.config.view.observation(self.raw, self.task, images))
         return obs
 
     def groot_obs(self) -> dict[str, Any]:

@@ -206,6 +206,7 @@ def test_groot_policy_candidates_are_env_actions_in_the_recipes_part_order(
     obs = env.reset(0)
     assert obs["policy.video.left_view"].shape == (1, 16, 16, 3) and "policy.state.gripper_qpos" in obs
     assert obs["policy.annotation.human.action.task_description"] == [env.task]
+    assert np.shares_memory(obs["policy.video.left_view"], obs["observation.images.left_view"])  # no copy
     assert not any(k.startswith(("video.", "state.")) for k in obs)  # the recipe's own keys stay LeRobot's
     cands = adapter.sample_chunks(as_policy_batch(obs), 4, torch.Generator().manual_seed(0))[0]
     assert cands.shape == (4, 16, 12)
