@@ -56,6 +56,7 @@ every subcommand except ``tasks`` prints the installation steps and exits with s
 
 from __future__ import annotations
 
+import functools
 import importlib
 import json
 import os
@@ -69,6 +70,7 @@ import numpy as np
 
 from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
+from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robosuite_env import IMAGE_PREFIX, STATE_KEY, TASK_KEY
 
 ROBOT = "PandaOmron"
@@ -1035,8 +1037,9 @@ class CheckConfig:
 
 
 @dataclass
-class RobocasaEnvOptions:
-    """Settings shared by ``collect`` and ``evaluate``."""
+class RobocasaEnvOptions(ExecutorOptions):
+    """Settings shared by ``collect`` and ``evaluate`` (and where their episodes run:
+    :class:`~deas_vla.recipes.parallel.ExecutorOptions`)."""
 
     task: str = option(
         "", help="atomic task, RoboCasa 0.2 or 1.0 name (see `deas-vla robocasa tasks`)", required=True
@@ -1053,6 +1056,9 @@ class RobocasaEnvOptions:
     )
     max_steps: int | None = option(None, help="episode time limit (default: the task's horizon)")
     execute_steps: int | None = option(None, help="actions executed per chunk (default: all / H)")
+    workers: int = option(
+        1, help="episode workers: processes (--executor local; collect runs in this one) or Ray actors"
+    )
     progress: bool = option(True, help="progress bars")
 
 
@@ -1113,11 +1119,12 @@ def _cmd_collect(cfg: CollectConfig) -> int:
 def collect_robocasa(cfg: CollectConfig) -> int:
     """Roll the policy out on the collection protocol's scenes and objects (:func:`scene_protocol`),
     success checked every step (terminal at the first), and write the rollouts' ``meta/modality.json``."""
-    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+    from deas_vla.recipes.parallel import episode_source
+    from deas_vla.recipes.rollouts import collect
 
     version = robocasa_version()
     env_name(cfg.task, version)
-    adapter = robocasa_adapter(load_policy(cfg.policy), cfg.modality)
+    adapter = cached_adapter(cfg.policy, cfg.modality)
     env = RoboCasaEnv(
         RoboCasaConfig(
             task=cfg.task,
@@ -1128,10 +1135,12 @@ def collect_robocasa(cfg: CollectConfig) -> int:
         )
     )
     print(f"collection scenes: {protocol_text(version, False)}")
+    runner = SpecRunner(cfg.policy, cfg.modality, cfg.execute_steps, adapter=adapter)
+    source = episode_source(cfg, functools.partial(RoboCasaEnv, env.config), runner, workers=cfg.workers)
     try:
         res = collect(
             env,
-            ChunkPolicyRunner(AdapterChunkPolicy(adapter), execute_steps=cfg.execute_steps),
+            runner,
             cfg.output,
             cfg.episodes,
             split="collect",
@@ -1139,6 +1148,7 @@ def collect_robocasa(cfg: CollectConfig) -> int:
             repo_id=f"deas-vla/robocasa-{cfg.task}",
             progress=cfg.progress,
             episode_seeds=collection_plan(cfg.episodes),
+            episode_source=source,
         )
     finally:
         env.close()
@@ -1168,70 +1178,51 @@ def success_text(mode: str, every: int) -> str:
 def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on the evaluation protocol's scenes and
     objects; the methods are entries of :data:`deas_vla.recipes.evaluate.METHODS`, and all of them
-    score and execute the env's actions (:class:`RoboCasaPolicyAdapter`)."""
-    from deas_vla import Critic
-    from deas_vla.recipes.evaluate import (
-        MethodInputs,
-        PolicyHandle,
-        build_runners,
-        decision_stats,
-        evaluate_method,
-        new_result,
-        select_methods,
-    )
+    score and execute the env's actions (:class:`RoboCasaPolicyAdapter`). Each scene's episodes run
+    through :func:`deas_vla.recipes.parallel.evaluate_all` (``--executor``, ``--workers``)."""
+    import torch
+
+    from deas_vla.recipes.evaluate import new_result
+    from deas_vla.recipes.parallel import evaluate_all
     from deas_vla.recipes.report import format_table, write_report
 
     version = robocasa_version()
     name = env_name(cfg.task, version)
-    adapter = robocasa_adapter(load_policy(cfg.policy), cfg.modality)
-    policy = PolicyHandle(chunk=AdapterChunkPolicy(adapter), sampler_policy=adapter)
-    critics = {"deas": Critic.from_pretrained(cfg.critic)}
-    names = ["base", "deas-greedy", "deas-softmax"]
-    if cfg.critic_h1:
-        critics["h1"] = Critic.from_pretrained(cfg.critic_h1)
-        names.append("iql-h1")
-    methods = select_methods(names)
-    inputs = MethodInputs(
-        policies={"base": policy},
-        critics=critics,
-        n=cfg.n,
-        temperature=cfg.temperature,
-        execute_steps=cfg.execute_steps,
-        encoder_for=_encoder_for,
-    )
-    runners = build_runners(methods, inputs)
-    every = int(cfg.execute_steps or critics["deas"].config.horizon)
+    methods = _methods(cfg)
+    every = _check_every(cfg)
     protocol = scene_protocol(version, evaluation=True)
     plan = eval_plan(cfg.episodes, cfg.seeds, scenes=[s for s, _ in protocol])
     results = {m.name: new_result(m, cfg.n) for m in methods}
+    threads = torch.get_num_threads() if cfg.workers == 1 and cfg.executor == "local" else 1
     for scene, _ in protocol:
         trial_seeds = [t.seed for t in plan if t.scene == scene]
         if not trial_seeds:  # fewer episodes than scenes
             continue
-        env = RoboCasaEnv(
-            RoboCasaConfig(
-                task=cfg.task,
-                unseen_objects=True,
-                scene=scene,
-                camera_size=cfg.camera_size,
-                max_steps=cfg.max_steps,
-                view=adapter.view,
-                success_check=cfg.success_check,
-                check_every=every,
-            )
+        scene_results, _, _ = evaluate_all(
+            robocasa_workbench,
+            (cfg, scene),
+            methods,
+            trial_seeds,
+            cfg.n,
+            workers=cfg.workers,
+            threads=threads,
+            progress=cfg.progress,
+            executor=cfg,
         )
-        try:
-            for mname, runner in runners.items():
-                label = f"{mname} scene {scene}" if scene is not None else mname
-                r, _ = evaluate_method(env, runner, label, trial_seeds, progress=cfg.progress)
-                results[mname].seeds += r.seeds
-                results[mname].successes += r.successes
-                results[mname].lengths += r.lengths
-                results[mname].seconds += r.seconds
-        finally:
-            env.close()
-    for mname, runner in runners.items():
-        decision_stats(results[mname], getattr(runner, "decisions", []))
+        for r in scene_results:
+            results[r.name].seeds += r.seeds
+            results[r.name].successes += r.successes
+            results[r.name].lengths += r.lengths
+            results[r.name].seconds += r.seconds
+            for key in ("score_spread", "diversity"):  # per-scene means, weighted by episodes
+                if getattr(r, key, None) is not None:
+                    prev = getattr(results[r.name], key, None) or 0.0
+                    done = len(results[r.name].seeds) - len(r.seeds)
+                    setattr(
+                        results[r.name],
+                        key,
+                        (prev * done + getattr(r, key) * len(r.seeds)) / len(results[r.name].seeds),
+                    )
     ordered = list(results.values())
     title = f"RoboCasa {cfg.task} (robocasa {version}, env {name}): base vs value-guided sampling"
     meta = {
@@ -1250,6 +1241,101 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     print(format_table(ordered, title=header))
     print(f"report: {paths['report']}")
     return 0
+
+
+# ---- building the policy, critics and runners where the episodes run --------------------------------
+_CACHE: dict[tuple, Any] = {}
+
+
+def cached_adapter(spec: str, modality: str | None) -> Any:
+    """:func:`robocasa_adapter` of ``spec``, loaded once per process (a GR00T checkpoint is big)."""
+    key = ("policy", spec, modality)
+    if key not in _CACHE:
+        _CACHE[key] = robocasa_adapter(load_policy(spec), modality)
+    return _CACHE[key]
+
+
+def _critic(path: str) -> Any:
+    from deas_vla import Critic
+
+    key = ("critic", str(Path(path).resolve()))
+    if key not in _CACHE:
+        _CACHE[key] = Critic.from_pretrained(path)
+    return _CACHE[key]
+
+
+def _methods(cfg: EvaluateConfig) -> list[Any]:
+    from deas_vla.recipes.evaluate import select_methods
+
+    return select_methods(["base", "deas-greedy", "deas-softmax"] + (["iql-h1"] if cfg.critic_h1 else []))
+
+
+def _check_every(cfg: EvaluateConfig) -> int:
+    return int(cfg.execute_steps or _critic(cfg.critic).config.horizon)
+
+
+def robocasa_workbench(arg: tuple[EvaluateConfig, tuple[int, int] | None]) -> Any:
+    """What one evaluation worker runs with: the scene's env and a runner per method (top level, so
+    a spawned process or a Ray actor can build it from the command line's config)."""
+    from deas_vla.recipes.evaluate import MethodInputs, PolicyHandle, build_runners
+    from deas_vla.recipes.parallel import Workbench
+
+    cfg, scene = arg
+    adapter = cached_adapter(cfg.policy, cfg.modality)
+    critics = {"deas": _critic(cfg.critic)}
+    if cfg.critic_h1:
+        critics["h1"] = _critic(cfg.critic_h1)
+    inputs = MethodInputs(
+        policies={"base": PolicyHandle(chunk=AdapterChunkPolicy(adapter), sampler_policy=adapter)},
+        critics=critics,
+        n=cfg.n,
+        temperature=cfg.temperature,
+        execute_steps=cfg.execute_steps,
+        encoder_for=_encoder_for,
+    )
+    env = RoboCasaEnv(
+        RoboCasaConfig(
+            task=cfg.task,
+            unseen_objects=True,
+            scene=scene,
+            camera_size=cfg.camera_size,
+            max_steps=cfg.max_steps,
+            view=adapter.view,
+            success_check=cfg.success_check,
+            check_every=_check_every(cfg),
+        )
+    )
+    return Workbench(env=env, runners=build_runners(_methods(cfg), inputs))
+
+
+class SpecRunner:
+    """The collection policy as an episode runner (``reset(seed)``, ``runner(obs) -> (K, A)``) that
+    pickles as its command-line spec and loads the policy where it runs (a Ray worker)."""
+
+    def __init__(
+        self, spec: str, modality: str | None, execute_steps: int | None, adapter: Any = None
+    ) -> None:
+        self.spec, self.modality, self.execute_steps = spec, modality, execute_steps
+        self._runner = self._make(adapter) if adapter is not None else None
+
+    def _make(self, adapter: Any) -> Any:
+        from deas_vla.recipes.rollouts import ChunkPolicyRunner
+
+        return ChunkPolicyRunner(AdapterChunkPolicy(adapter), execute_steps=self.execute_steps)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_runner": None}
+
+    def _get(self) -> Any:
+        if self._runner is None:
+            self._runner = self._make(cached_adapter(self.spec, self.modality))
+        return self._runner
+
+    def reset(self, seed: int) -> None:
+        self._get().reset(seed)
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+        return self._get()(obs)
 
 
 def max_steps_text(cfg: RobocasaEnvOptions, version: str) -> str:

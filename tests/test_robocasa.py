@@ -25,6 +25,13 @@ V02, V10 = dbl.VERSIONS
 GRIPPER, MODE = rc.BINARY_DIMS["gripper_close"], rc.BINARY_DIMS["control_mode"]
 
 
+@pytest.fixture(autouse=True)
+def _fresh_cache():
+    rc._CACHE.clear()  # policies and critics are loaded once per process
+    yield
+    rc._CACHE.clear()
+
+
 @pytest.fixture(params=dbl.VERSIONS)
 def robocasa(request, monkeypatch, tmp_path):
     return dbl.install(monkeypatch, tmp_path, request.param)
@@ -429,6 +436,46 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
     methods = [r["method"] for r in rec["results"]]
     assert methods[0] == "base" and {"deas-softmax", "iql-h1"} <= set(methods) and len(methods) == 4
     assert rec["results"][0]["success_rate"] == 1.0  # the lift holds: counted at the step-16 boundary
+
+
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded, use of fork:DeprecationWarning")
+def test_executor_options_are_the_shared_ones_and_reach_collect(monkeypatch, tmp_path) -> None:
+    from deas_vla.recipes import parallel
+
+    assert issubclass(rc.CollectConfig, parallel.ExecutorOptions) and issubclass(
+        rc.EvaluateConfig, parallel.ExecutorOptions
+    )
+    with pytest.raises(DeasError, match="need --executor ray"):
+        rc.EvaluateConfig(task="t", policy="p", output="o", critic="c", ray_address="auto")
+    dbl.install(monkeypatch, tmp_path, V10)
+    seen = {}
+
+    def source(options, make_env, policy, workers=2, **kw):
+        seen.update(options=options, env=make_env(), policy=policy, workers=workers)
+        return None  # the local executor's answer: collect runs the episodes itself
+
+    monkeypatch.setattr(parallel, "episode_source", source)
+    cfg = rc.CollectConfig(
+        task="PnPCounterToMicrowave",
+        policy="tests.fixtures.robocasa_double:make_groot_policy",
+        output=str(tmp_path / "out"),
+        episodes=1,
+        camera_size=32,
+        max_steps=12,
+        workers=3,
+        progress=False,
+    )
+    assert rc.collect_robocasa(cfg) == 0
+    assert (
+        seen["options"] is cfg and seen["workers"] == 3 and seen["env"].create_kwargs["split"] == "pretrain"
+    )
+    import pickle
+
+    runner = pickle.loads(pickle.dumps(seen["policy"]))  # only the spec travels; the policy loads there
+    assert runner._runner is None and runner.spec == cfg.policy
+    env = seen["env"]
+    runner.reset(0)
+    assert runner(env.reset(0)).shape == (16, 12)
 
 
 # ---- a real robosuite PandaOmron, and no RoboCasa ---------------------------------------------------
