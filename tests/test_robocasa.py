@@ -507,7 +507,11 @@ def test_evaluation_in_worker_processes_gives_the_same_table(monkeypatch, tmp_pa
         rec = json.loads((tmp_path / f"w{workers}" / "results.json").read_text())
         return {r["method"]: rec["per_episode"][r["method"]] for r in rec["results"]}
 
-    assert run(2) == run(1)
+    try:
+        assert run(2) == run(1)
+    finally:  # the package was imported here too: leave no robocasa behind for the next tests
+        for name in [m for m in sys.modules if m == "robocasa" or m.startswith("robocasa.")]:
+            del sys.modules[name]
 
 
 # ---- a real robosuite PandaOmron, and no RoboCasa ---------------------------------------------------
