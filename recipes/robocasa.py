@@ -50,6 +50,12 @@ critic sees a candidate:
   ``robocasa collect`` writes such a file for its own rollouts;
 - a ``<module>:<function>`` callable reads the recipe's LeRobot keys and emits env actions.
 
+Where episodes run: the configs inherit :class:`~deas_vla.recipes.parallel.ExecutorOptions`
+(``--executor local|ray``, ``--ray-address``, ``--gpus-per-worker``) plus ``--workers``; each
+scene's evaluation goes through :func:`~deas_vla.recipes.parallel.evaluate_all` (policy, critics
+and env built where the episodes run, once per process) and collection episodes through
+:func:`~deas_vla.recipes.parallel.episode_source` (one writer, resume unchanged).
+
 RoboCasa is not on PyPI and its kitchen assets (~10 GB) come from its own script; without them
 every subcommand except ``tasks`` prints the installation steps and exits with status 2.
 """
@@ -1048,8 +1054,8 @@ class RobocasaEnvOptions(ExecutorOptions):
     output: str = option("", help="output folder", required=True)
     modality: str | None = option(
         None,
-        help="meta/modality.json (or its dataset folder) of the data a lerobot: policy was trained on "
-        "(default: beside the checkpoint or under its train_config.json dataset root)",
+        help="meta/modality.json (or its dataset folder) of the data a lerobot: policy was trained on; "
+        "when not given, looked for beside the checkpoint and under its train_config.json dataset root",
     )
     camera_size: int = option(
         CAMERA_SIZE, help="camera height and width (256: the DEAS data and checkpoints)"
