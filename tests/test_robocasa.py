@@ -416,13 +416,16 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
     modality = json.loads((out / "meta" / "modality.json").read_text())
     assert list(modality["action"]) == [n for n, _ in rc.ACTION_PARTS]
     assert rc.lerobot_view(modality, "rollouts").thresholds == ((GRIPPER, 0.0), (MODE, 0.0))
-    critic, h1 = _tiny_critic(tmp_path, "critic"), _tiny_critic(tmp_path, "h1", horizon=1)
+    # train-critic on the collected rollouts (episodes end at success after 10 steps: H = 8)
+    critic, h1 = str(tmp_path / "critic"), _tiny_critic(tmp_path, "h1", horizon=1)
+    train = ["train-critic", "--dataset", str(out), "--output", critic, "--horizon", "8", "--steps", "3"]
+    assert main([*train, "--batch-size", "4", "--q-hidden", "16", "--v-hidden", "16", "--no-progress"]) == 0
     report = tmp_path / "report"
     args = ["robocasa", "evaluate", *common, "--output", str(report), "--critic", critic, "--critic-h1", h1]
     args += ["--episodes", "2", "--seeds", "1", "--n", "3", "--success-check", "chunk"]
     assert main(args) == 0
     text = capsys.readouterr().out
-    assert "success counting: chunk: checked at chunk boundaries (every 16 steps" in text
+    assert "success counting: chunk: checked at chunk boundaries (every 8 steps" in text
     if version == V10:
         assert "scenes: RoboCasa 1.0.1: split 'target'" in text and created[-1][1]["split"] == "target"
     else:
@@ -436,6 +439,7 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
     methods = [r["method"] for r in rec["results"]]
     assert methods[0] == "base" and {"deas-softmax", "iql-h1"} <= set(methods) and len(methods) == 4
     assert rec["results"][0]["success_rate"] == 1.0  # the lift holds: counted at the step-16 boundary
+    assert all(n == 20 for n in rec["per_episode"]["base"]["lengths"])  # chunk counting runs to the horizon
 
 
 @pytest.mark.filterwarnings("ignore:This process .* is multi-threaded, use of fork:DeprecationWarning")
