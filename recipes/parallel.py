@@ -299,9 +299,7 @@ def ray_imap(
                     raise (cause if isinstance(cause, BaseException) else exc) from None
                 submit(a)
                 yield j, out
-        finally:
-            for ref in running:
-                ray.cancel(ref, force=True)
+        finally:  # what is still running stops with its actor
             for actor in actors:
                 ray.kill(actor)
 

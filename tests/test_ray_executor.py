@@ -66,6 +66,10 @@ def build_bench(arg: dict) -> Workbench:
     return Workbench(env, runners)
 
 
+def broken_bench(arg: dict) -> Workbench:
+    raise DeasError(f"method needs the 'deas' critic, which was not built ({arg['why']})")
+
+
 @pytest.fixture(scope="module")
 def cluster():
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -121,6 +125,9 @@ def test_ray_table_equals_the_local_one_and_a_dead_worker_is_rerun(
 
     with pytest.raises(DeasError, match="the Ray cluster has 0 GPU"):
         _worker_count(cluster, 2, 1.0, 1.0)
+    # an error raised in a worker (here: building its runners) comes back as itself, once
+    with pytest.raises(DeasError, match=r"^method needs the 'deas' critic, which was not built \(x\)$"):
+        evaluate_all(broken_bench, {"why": "x"}, methods, SEEDS, n=1, workers=2, progress=False, executor=RAY)
 
 
 def test_collection_on_ray_writes_from_the_driver_and_resumes(cluster, tmp_path) -> None:
