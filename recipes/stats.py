@@ -27,7 +27,8 @@ def wilson_interval(successes: int, n: int, z: float = 1.959964) -> tuple[float,
     denom = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # the interval always holds p (rounding can leave 10/10's upper bound at 0.9999999999999999)
+    return min(max(0.0, centre - half), p), max(min(1.0, centre + half), p)
 
 
 def mcnemar_exact(only_a: int, only_b: int) -> float:
