@@ -586,6 +586,9 @@ def test_num_shards_split_join_and_refusals(
     # process 1 again without --resume: its own shard exists, so this is a rerun, not a sibling
     assert main(_embed_argv(root, tiny_vlm, out, "--num-shards", "2", "--shard-index", "1")) == 2
     assert "pass --resume to continue it" in capsys.readouterr().err
+    # another process count without --resume: refused, saying that --resume takes any count
+    assert main(_embed_argv(root, tiny_vlm, out, "--num-shards", "3", "--shard-index", "0")) == 2
+    assert "(started by 2 processes; it may be resumed with any count)" in capsys.readouterr().err
     # another encoder joining is refused as in one process
     state = encoder_from_spec("state:observation.environment_state", dataset=root)
     with pytest.raises(DeasError, match="refusing to mix embeddings"):
