@@ -65,7 +65,8 @@ MAX_TRIES = 3
 
 @dataclass
 class ExecutorOptions:
-    """Where rollouts and evaluation episodes run; a recipe's config inherits these three flags."""
+    """Where rollouts and evaluation episodes run; a recipe's config inherits these three flags
+    (a subclass that defines ``__post_init__`` calls ``super().__post_init__()``)."""
 
     executor: str = option(
         "local",
