@@ -1,32 +1,65 @@
-"""The diffusion base policy of the demo: a small LeRobot ``DiffusionPolicy`` on robosuite state.
+"""The diffusion base policy of the demo: a small LeRobot ``DiffusionPolicy`` on robosuite observations.
 
-:func:`train_diffusion_bc` behaviour-clones it on the successful episodes of a rollout dataset
-(DDIM 10 steps, U-Net 32/64/128, inputs ``observation.state`` and
-``observation.environment_state``); :class:`DiffusionChunkPolicy` loads the saved checkpoint as
-``f(obs, n) -> (n, H, A)`` for rollouts and base runs, reseeded per episode, with
-:meth:`~DiffusionChunkPolicy.sample_batch` for many observations at once.
+It is trained, and fine-tuned, only through the library's :func:`deas_vla.finetune.finetune`:
+:func:`write_policy_config` writes the LeRobot ``config.json`` of a fresh policy (DDIM 10 steps,
+U-Net 32/64/128; inputs ``observation.state`` and either ``observation.environment_state`` or one
+camera through LeRobot's own ResNet-18 backbone with random initial weights), and
+:func:`train_policy` runs ``finetune`` from that config (the base policy, by plain BC) or from a
+checkpoint (the fine-tuned methods, with critic weights). :class:`DiffusionChunkPolicy` loads a
+saved checkpoint as ``f(obs, n) -> (n, H, A)`` for rollouts and base runs, reseeded per episode,
+with :meth:`~DiffusionChunkPolicy.sample_batch` for many observations at once.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from deas_vla.errors import DeasError, require
-from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, STATE_KEY, as_policy_batch
+from deas_vla.errors import require
+from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, IMAGE_PREFIX, STATE_KEY, lerobot_policy_batch
+
+TRAIN_INFO = "train_info.json"
 
 
-def _diffusion_config(state_dim: int, env_dim: int, action_dim: int, horizon: int) -> Any:
+def diffusion_config(
+    state_dim: int,
+    env_dim: int | None,
+    action_dim: int,
+    horizon: int,
+    camera: str | None = None,
+    camera_size: int = 84,
+    lr: float = 1e-3,
+    warmup: int = 50,
+) -> Any:
+    """The demo's LeRobot ``DiffusionConfig``: ``observation.state`` plus the object poses
+    (``env_dim``) or one camera (``camera``: ``observation.images.<camera>``, ``(3, S, S)``, LeRobot's
+    ResNet-18 with group norm, random initial weights: nothing is downloaded, random crop to 90%)."""
     cfg_mod = require(
         "lerobot.policies.diffusion.configuration_diffusion", "lerobot", "the diffusion base policy"
     )
     types = require("lerobot.configs.types", "lerobot", "the diffusion base policy")
     ft, pf = types.FeatureType, types.PolicyFeature
+    inputs = {STATE_KEY: pf(ft.STATE, (state_dim,))}
+    vision: dict[str, Any] = {}
+    if camera is not None:
+        inputs[IMAGE_PREFIX + camera] = pf(ft.VISUAL, (3, camera_size, camera_size))
+        crop = int(round(0.9 * camera_size))
+        vision = dict(
+            vision_backbone="resnet18",
+            pretrained_backbone_weights=None,
+            use_group_norm=True,
+            crop_shape=(crop, crop),
+            crop_is_random=True,
+            spatial_softmax_num_keypoints=32,
+        )
+    else:
+        inputs[ENV_STATE_KEY] = pf(ft.ENV, (int(env_dim or 0),))
     return cfg_mod.DiffusionConfig(
-        input_features={STATE_KEY: pf(ft.STATE, (state_dim,)), ENV_STATE_KEY: pf(ft.ENV, (env_dim,))},
+        input_features=inputs,
         output_features={"action": pf(ft.ACTION, (action_dim,))},
         n_obs_steps=1,
         horizon=horizon,
@@ -37,94 +70,75 @@ def _diffusion_config(state_dim: int, env_dim: int, action_dim: int, horizon: in
         noise_scheduler_type="DDIM",
         num_train_timesteps=100,
         num_inference_steps=10,
-        optimizer_lr=1e-3,
+        optimizer_lr=lr,
+        scheduler_warmup_steps=warmup,
         device="cpu",
+        **vision,
     )
 
 
-def _chunk_targets(action: np.ndarray, starts: np.ndarray, lengths: np.ndarray, horizon: int):
-    """Rows of every frame of the given episodes and their ``(T, H, A)`` action chunks, padded by
-    repeating the episode's last action, with the ``(T, H)`` pad mask."""
-    rows, chunks, pads = [], [], []
-    for s, n in zip(starts, lengths, strict=True):
-        idx = np.arange(n)[:, None] + np.arange(horizon)[None, :]
-        pads.append(idx >= n)
-        chunks.append(action[s + np.minimum(idx, n - 1)])
-        rows.append(s + np.arange(n))
-    return np.concatenate(rows), np.concatenate(chunks), np.concatenate(pads)
+def write_policy_config(folder: str | Path, **kwargs: Any) -> Path:
+    """Save :func:`diffusion_config` ``(**kwargs)`` as ``<folder>/config.json`` (LeRobot's own
+    format, with ``"type": "diffusion"``) for ``finetune(policy_config=...)``; returns the file."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    diffusion_config(**kwargs)._save_pretrained(folder)
+    return folder / "config.json"
 
 
-def train_diffusion_bc(
-    dataset: str | Path,
+def train_policy(
     output: str | Path,
+    datasets: Sequence[str | Path],
     steps: int,
-    horizon: int = 16,
+    *,
+    policy: str | Path | None = None,
+    policy_config: str | Path | None = None,
+    scores: Sequence[str | Path] = (),
+    mode: str = "bc",
+    lr: float | None = None,
     batch_size: int = 64,
     seed: int = 0,
     progress: bool = True,
 ) -> Path:
-    """Behaviour-clone a small LeRobot ``DiffusionPolicy`` on the successful episodes of ``dataset``.
+    """Train with :func:`deas_vla.finetune.finetune` (weights by sampling) from a checkpoint
+    (``policy``) or a fresh config (``policy_config``) on the mixed ``datasets``; frames of a
+    dataset without ``scores`` weigh 1. A finished folder (``train_info.json``) is returned as it
+    is; an interrupted one resumes from its newest checkpoint. Returns the LeRobot checkpoint folder."""
+    from deas_vla.finetune import FinetuneConfig, finetune
 
-    Saves the policy and its pre/post processors at ``output`` (LeRobot's ``save_pretrained``:
-    config.json + model.safetensors + processor files) and returns that folder.
-    """
-    import torch
-    from tqdm.auto import tqdm
-
-    from deas_vla.data.load import load_rollouts
-
-    factory = require("lerobot.policies.factory", "lerobot", "the diffusion base policy")
-    modeling = require(
-        "lerobot.policies.diffusion.modeling_diffusion", "lerobot", "the diffusion base policy"
-    )
-    r = load_rollouts(dataset, embedding_key=ENV_STATE_KEY)
-    ep_success = np.logical_or.reduceat(r.success, r.episode_starts) if r.success is not None else None
-    if ep_success is None or not ep_success.any():
-        raise DeasError(f"{dataset}: no successful episode to behaviour-clone (next.success never true)")
-    keep = np.flatnonzero(ep_success)
-    rows, chunks, pads = _chunk_targets(r.action, r.episode_starts[keep], r.episode_lengths[keep], horizon)
-    state, env_state = r.state[rows], r.embedding[rows]
-    cfg = _diffusion_config(r.state_dim, r.embedding.shape[1], r.action_dim, horizon)
-
-    def stats(x: np.ndarray) -> dict[str, np.ndarray]:
-        x = x.reshape(-1, x.shape[-1]).astype(np.float32)
-        return {"mean": x.mean(0), "std": x.std(0) + 1e-6, "min": x.min(0), "max": x.max(0)}
-
-    dataset_stats = {STATE_KEY: stats(state), ENV_STATE_KEY: stats(env_state), "action": stats(chunks)}
-    torch.manual_seed(seed)
-    policy = modeling.DiffusionPolicy(cfg)
-    pre, post = factory.make_pre_post_processors(cfg, dataset_stats=dataset_stats)
-    opt = torch.optim.AdamW(policy.parameters(), lr=cfg.optimizer_lr, weight_decay=cfg.optimizer_weight_decay)
-    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=steps)
-    gen = np.random.default_rng(seed)
-    tensors = {
-        STATE_KEY: torch.from_numpy(state[:, None].astype(np.float32)),
-        ENV_STATE_KEY: torch.from_numpy(env_state[:, None].astype(np.float32)),
-        "action": torch.from_numpy(chunks.astype(np.float32)),
-        "action_is_pad": torch.from_numpy(pads),
-    }
-    policy.train()
-    bar = tqdm(range(steps), desc="train diffusion (BC)", disable=not progress, leave=False)
-    for _ in bar:
-        pick = torch.from_numpy(gen.integers(0, len(rows), batch_size))
-        batch = pre({k: v[pick] for k, v in tensors.items()})
-        loss, _ = policy.forward(batch)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        sched.step()
-        bar.set_postfix(loss=f"{loss.item():.3f}")
-    bar.close()
-    policy.eval()
     out = Path(output)
-    policy.save_pretrained(out)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
-    (out / "bc_info.json").write_text(
-        json.dumps(
-            {"dataset": str(dataset), "episodes": int(len(keep)), "frames": int(len(rows)), "steps": steps}
-        )
+    if (out / TRAIN_INFO).is_file():
+        return out
+    cfg = FinetuneConfig(
+        dataset=[str(d) for d in datasets],
+        policy=None if policy is None else str(policy),
+        policy_config=None if policy_config is None else str(policy_config),
+        scores=[str(s) for s in scores],
+        mode=mode,
+        steps=steps,
+        batch_size=batch_size,
+        lr=lr,
+        seed=seed,
+        device="cpu",
+        save_every=max(100, steps // 4),
+        log_every=max(1, min(50, steps)),
+        output=str(out),
+        resume=(out / "finetune_config.json").is_file(),
+        progress=progress,
     )
+    finetune(cfg)
+    weights = json.loads((out / "weights.json").read_text())
+    info = {
+        "datasets": [str(d) for d in datasets],
+        "scores": [str(s) for s in scores],
+        "mode": mode,
+        "steps": steps,
+        "from": "config" if policy is None else str(policy),
+        "frames": weights["stats"]["frames"],
+        "ess_fraction": weights["stats"].get("ess_fraction"),
+        "zero_fraction": weights["stats"].get("zero_fraction"),
+    }
+    (out / TRAIN_INFO).write_text(json.dumps(info, indent=2))
     return out
 
 
@@ -157,7 +171,7 @@ class DiffusionChunkPolicy:
         self.adapter.reset()
 
     def __call__(self, obs: dict[str, Any], n: int = 1, generator: Any = None) -> np.ndarray:
-        batch = obs if _is_batched(obs) else as_policy_batch(obs)
+        batch = obs if _is_batched(obs) else lerobot_policy_batch(obs)
         chunks = self.adapter.sample_chunks(batch, n, generator or self.generator)
         return chunks[0].numpy()
 

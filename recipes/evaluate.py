@@ -54,42 +54,95 @@ class Method:
         return 1 if self.selection == "none" else int(n)
 
 
+#: The policy name of the RL methods' actor: the base policy fine-tuned by BC on the demos and
+#: all rollouts (``bc-all``) where the recipe fine-tunes one, as the paper does; the base policy
+#: itself where it does not (a scripted base, the RoboCasa recipe, ``--observation pixels``).
+ACTOR = "actor"
+
 #: Every method a recipe can evaluate, in table order.
 METHODS: dict[str, Method] = {
     m.name: m
     for m in (
         Method("base", "base policy", description="the base policy alone"),
         Method(
-            "deas-greedy",
+            "filtered-bc",
+            "Filtered BC (fine-tuned)",
+            policy="filtered-bc",
+            description="the base policy fine-tuned by BC on the BC demos + the successful rollouts "
+            "(the paper's Filtered BC)",
+        ),
+        Method(
+            "bc-all",
+            "BC on demos + all rollouts",
+            policy="bc-all",
+            description="the base policy fine-tuned by BC on the BC demos + all rollouts (the RL methods' actor)",
+        ),
+        Method(
+            "awr",
+            "AWR, DEAS advantages (fine-tuned)",
+            policy="awr",
+            description="the base policy fine-tuned on the BC demos (weight 1) + the rollouts weighted by "
+            "min(exp(A / beta), 20) of the DEAS critic (normalised to mean 1)",
+        ),
+        Method(
+            "iql-h1",
+            "H=1 critic (IQL-style), greedy",
+            policy=ACTOR,
+            critic="h1",
+            selection="first-action",
+            description="best of N actor chunks by an H=1 critic (same trainer) on each chunk's first action",
+        ),
+        Method(
+            "qc",
+            "QC critic, best-of-N (greedy)",
+            policy=ACTOR,
+            critic="qc",
+            selection="greedy",
+            description="best of N actor chunks by a chunk critic whose target bootstraps from the actor's own "
+            "chunks at s_{t+H} (recipes/qc.py)",
+        ),
+        Method(
+            "deas",
             "DEAS best-of-N (greedy)",
+            policy=ACTOR,
+            critic="deas",
+            selection="greedy",
+            description="best of N actor chunks by the DEAS critic's min-over-heads Q",
+        ),
+        Method(
+            "deas-softmax",
+            "DEAS softmax-of-N",
+            policy=ACTOR,
+            critic="deas",
+            selection="softmax",
+            description="one of N actor chunks drawn by softmax(Q / temperature) of the DEAS critic",
+        ),
+        Method(
+            "deas-base",
+            "DEAS best-of-N over base",
             critic="deas",
             selection="greedy",
             description="best of N base-policy chunks by the DEAS critic's min-over-heads Q",
         ),
         Method(
-            "deas-softmax",
-            "DEAS softmax-of-N",
+            "finetuned",
+            "fine-tuned alone",
+            policy="finetuned",
+            description="the round's fine-tuned policy alone (--rounds)",
+        ),
+        Method(
+            "finetuned-deas",
+            "fine-tuned + DEAS best-of-N",
+            policy="finetuned",
             critic="deas",
-            selection="softmax",
-            description="one of N base-policy chunks drawn by softmax(Q / temperature) of the DEAS critic",
-        ),
-        Method(
-            "iql-h1",
-            "H=1 critic (IQL-style), greedy",
-            critic="h1",
-            selection="first-action",
-            description="best of N chunks by an H=1 critic (same trainer) on each chunk's first action",
-        ),
-        Method(
-            "qc",
-            "QC critic, best-of-N (greedy)",
-            critic="qc",
             selection="greedy",
-            description="best of N chunks by a chunk critic whose target bootstraps from the policy's own "
-            "chunks at s_{t+H} (recipes/qc.py)",
+            description="best of N chunks of the round's fine-tuned policy by the round's DEAS critic (--rounds)",
         ),
     )
 }
+
+#: older names still accepted by :func:`select_methods`
+ALIASES = {"deas-greedy": "deas"}
 
 
 def method_names() -> list[str]:
@@ -99,7 +152,7 @@ def method_names() -> list[str]:
 def select_methods(names: Sequence[str], reference: str = "base") -> list[Method]:
     """The table entries called ``names`` (in table order, each once), ``reference`` always first;
     an unknown name is refused with the valid ones."""
-    wanted = [n.strip() for n in names if n.strip()]
+    wanted = [ALIASES.get(n.strip(), n.strip()) for n in names if n.strip()]
     unknown = [n for n in wanted if n not in METHODS]
     if unknown:
         raise DeasError(
@@ -117,13 +170,16 @@ class PolicyHandle:
     ``chunk``: ``f(obs, n) -> (n, H, A)`` in the env's action space, with ``reseed(seed)`` when it
     is stochastic; ``sampler_policy`` (+ ``adapter_kwargs``): what
     :class:`~deas_vla.sampler.ValueGuidedSampler` wraps (a LeRobot policy with its processors, a
-    GR00T policy, a callable); ``postprocess`` maps the sampler's actions to the env's.
+    GR00T policy, a callable); ``postprocess`` maps the sampler's actions to the env's; ``batch``
+    makes the sampler's batch of one from an env observation (default
+    :func:`~deas_vla.recipes.robosuite_env.as_policy_batch`).
     """
 
     chunk: Callable[..., Any]
     sampler_policy: Any = None
     adapter_kwargs: dict[str, Any] = field(default_factory=dict)
     postprocess: Callable[[np.ndarray], np.ndarray] | None = None
+    batch: Callable[[dict[str, Any]], dict[str, Any]] | None = None
 
 
 @dataclass
@@ -142,9 +198,12 @@ def build_runner(method: Method, inputs: MethodInputs) -> Any:
     """The episode runner of ``method``; a policy or critic it needs but ``inputs`` lacks is named."""
     from deas_vla.recipes.runners import BaseRunner, FirstActionRunner, SamplerRunner
 
-    if method.policy not in inputs.policies:
+    name = method.policy
+    if name == ACTOR and ACTOR not in inputs.policies:
+        name = "base"  # no fine-tuned actor in this recipe: the RL methods run over the base policy
+    if name not in inputs.policies:
         raise DeasError(f"method {method.name} needs the policy {method.policy!r}, which was not built")
-    policy = inputs.policies[method.policy]
+    policy = inputs.policies[name]
     if method.selection == "none":
         return BaseRunner(policy.chunk, execute_steps=inputs.execute_steps)
     if method.critic not in inputs.critics:
@@ -155,7 +214,9 @@ def build_runner(method: Method, inputs: MethodInputs) -> Any:
     critic = inputs.critics[method.critic]
     encoder = inputs.encoder_for(critic)
     if method.selection == "first-action":
-        return FirstActionRunner(policy.chunk, critic, inputs.n, inputs.execute_steps, encoder=encoder)
+        return FirstActionRunner(
+            policy.chunk, critic, inputs.n, inputs.execute_steps, encoder=encoder, batch=policy.batch
+        )
     from deas_vla.sampler import ValueGuidedSampler
 
     sampler = ValueGuidedSampler(
@@ -168,7 +229,7 @@ def build_runner(method: Method, inputs: MethodInputs) -> Any:
         encoder=encoder,
         **policy.adapter_kwargs,
     )
-    return SamplerRunner(sampler, policy.chunk, postprocess=policy.postprocess)
+    return SamplerRunner(sampler, policy.chunk, postprocess=policy.postprocess, batch=policy.batch)
 
 
 def build_runners(methods: Sequence[Method], inputs: MethodInputs) -> dict[str, Any]:

@@ -275,10 +275,12 @@ def groot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task: s
     return out
 
 
-def as_policy_batch(obs: dict[str, Any]) -> dict[str, Any]:
+def as_policy_batch(obs: dict[str, Any], channels_first: bool = False) -> dict[str, Any]:
     """A LeRobot observation as a batch of one: arrays become ``(1, ...)`` torch tensors and the
     task a one-item list, the form LeRobot policies' preprocessors and the sampler take. Lists
-    (GR00T's ``annotation.*``, already one item per batch row) are kept as they are."""
+    (GR00T's ``annotation.*``, already one item per batch row) are kept as they are.
+    ``channels_first``: camera frames ``observation.images.*`` ``(H, W, 3)`` uint8 become
+    ``(1, 3, H, W)`` float32 in ``[0, 1]``, what a LeRobot policy takes (as ``lerobot-eval`` feeds it)."""
     import torch
 
     out: dict[str, Any] = {}
@@ -287,9 +289,17 @@ def as_policy_batch(obs: dict[str, Any]) -> dict[str, Any]:
             out[key] = [value]
         elif isinstance(value, (list, tuple)):
             out[key] = value
+        elif channels_first and key.startswith(IMAGE_PREFIX):
+            img = torch.as_tensor(np.ascontiguousarray(value))
+            out[key] = (img.permute(2, 0, 1).float() / 255.0)[None]
         else:
             out[key] = torch.as_tensor(np.asarray(value))[None]
     return out
+
+
+def lerobot_policy_batch(obs: dict[str, Any]) -> dict[str, Any]:
+    """:func:`as_policy_batch` with camera frames channels first in ``[0, 1]`` (LeRobot policies)."""
+    return as_policy_batch(obs, channels_first=True)
 
 
 ChunkFn = Callable[[dict[str, Any]], np.ndarray]

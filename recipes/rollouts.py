@@ -311,3 +311,75 @@ def collect(
         if bars_were_on:
             datasets.enable_progress_bars()
     return result
+
+
+DERIVED_FILE = "deas_derived.json"
+
+
+def _derived_done(dst: Path, record: dict[str, Any]) -> bool:
+    path = dst / "meta" / DERIVED_FILE
+    return path.is_file() and json.loads(path.read_text()) == record
+
+
+def _finish_derived(tmp: Path, dst: Path, record: dict[str, Any]) -> Path:
+    (tmp / "meta" / DERIVED_FILE).write_text(json.dumps(record, indent=2))
+    if dst.exists():
+        shutil.rmtree(dst)
+    tmp.replace(dst)
+    return dst
+
+
+def any_success(root: str | Path) -> bool:
+    """Whether the collection at ``root`` holds a successful episode."""
+    return any((_read_collection(Path(root)) or {}).get("successes", []))
+
+
+def successful_episodes(src: str | Path, dst: str | Path) -> tuple[Path, int]:
+    """The successful episodes of the collection at ``src`` as a new LeRobot dataset at ``dst``
+    (LeRobot's own ``delete_episodes``: data, videos, episode metadata and stats re-indexed);
+    returns ``(dst, episodes kept)``. Reused when ``dst`` was made from the same collection."""
+    tools = require("lerobot.datasets.dataset_tools", "lerobot", "filtering a LeRobot dataset")
+    lerobot_ds = require("lerobot.datasets.lerobot_dataset", "lerobot", "filtering a LeRobot dataset")
+    src, dst = Path(src), Path(dst)
+    col = _read_collection(src)
+    if col is None:
+        raise DeasError(f"{src}: not a collection made by deas-vla (no meta/{COLLECTION_FILE})")
+    ok = [bool(s) for s in col["successes"]]
+    record = {"source": str(src.resolve()), "seeds": col["seeds"], "kept": ok}
+    if not any(ok):
+        raise DeasError(f"{src}: no successful episode among its {len(ok)} (next.success never true)")
+    if _derived_done(dst, record):
+        return dst, sum(ok)
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    failed = [i for i, s in enumerate(ok) if not s]
+    if failed:
+        ds = lerobot_ds.LeRobotDataset(f"local/{src.name}", root=src, video_backend="pyav")
+        tools.delete_episodes(ds, failed, output_dir=tmp, repo_id=f"local/{dst.name}")
+    else:
+        shutil.copytree(src, tmp, ignore=shutil.ignore_patterns(COMMIT_DIR))
+    return _finish_derived(tmp, dst, record), sum(ok)
+
+
+def merged_dataset(sources: Sequence[str | Path], dst: str | Path) -> Path:
+    """The collections ``sources`` concatenated into one LeRobot dataset at ``dst`` (LeRobot's own
+    ``merge_datasets``); reused when ``dst`` was made from the same collections."""
+    tools = require("lerobot.datasets.dataset_tools", "lerobot", "merging LeRobot datasets")
+    lerobot_ds = require("lerobot.datasets.lerobot_dataset", "lerobot", "merging LeRobot datasets")
+    dst = Path(dst)
+    record = {
+        "sources": [str(Path(s).resolve()) for s in sources],
+        "seeds": [(_read_collection(Path(s)) or {}).get("seeds") for s in sources],
+    }
+    if _derived_done(dst, record):
+        return dst
+    tmp = dst.with_name(dst.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    datasets = [
+        lerobot_ds.LeRobotDataset(f"local/{Path(s).name}-{i}", root=Path(s), video_backend="pyav")
+        for i, s in enumerate(sources)
+    ]
+    tools.merge_datasets(datasets, output_repo_id=f"local/{dst.name}", output_dir=tmp)
+    return _finish_derived(tmp, dst, record)

@@ -40,8 +40,8 @@ class SamplerRunner:
     """Drives a :class:`~deas_vla.sampler.ValueGuidedSampler` LeRobot-style (``select_action``).
 
     ``policy`` is the same base policy (reseeded per episode); ``postprocess`` maps the sampler's
-    actions to the env's (e.g. GR00T's gripper convention). Records, per decision, the spread of
-    the candidates' scores.
+    actions to the env's (e.g. GR00T's gripper convention), ``batch`` makes the sampler's input from
+    an env observation. Records, per decision, the spread of the candidates' scores.
     """
 
     def __init__(
@@ -49,8 +49,10 @@ class SamplerRunner:
         sampler: Any,
         policy: Callable[..., Any],
         postprocess: Callable[[np.ndarray], np.ndarray] | None = None,
+        batch: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         self.sampler, self.policy, self.postprocess = sampler, policy, postprocess
+        self.batch = batch or as_policy_batch
         self.decisions: list[dict[str, float]] = []
         self._last = None
 
@@ -64,7 +66,7 @@ class SamplerRunner:
         self.sampler.generator.manual_seed(int(seed))
 
     def __call__(self, obs: dict[str, Any]) -> np.ndarray:
-        action = self.sampler.select_action(as_policy_batch(obs))
+        action = self.sampler.select_action(self.batch(obs))
         res = self.sampler.last_result
         if res is not None and res is not self._last:
             self._last = res
@@ -82,7 +84,8 @@ class FirstActionRunner:
     an ``H = 1`` critic, execute the whole best chunk.
 
     The embedding comes from the observation column the critic was trained on, or from
-    ``encoder.encode_observation`` (an encoder from :mod:`deas_vla.embeddings`).
+    ``encoder.encode_observation`` (an encoder from :mod:`deas_vla.embeddings`) of ``batch(obs)``
+    (default :func:`~deas_vla.recipes.robosuite_env.as_policy_batch`).
     """
 
     def __init__(
@@ -92,6 +95,7 @@ class FirstActionRunner:
         n: int,
         execute_steps: int | None = None,
         encoder: Any = None,
+        batch: Callable[[dict[str, Any]], dict[str, Any]] | None = None,
     ) -> None:
         if critic.config.horizon != 1:
             raise DeasError(
@@ -99,6 +103,7 @@ class FirstActionRunner:
             )
         self.policy, self.critic, self.n, self.execute_steps = policy, critic.eval(), n, execute_steps
         self.encoder = encoder
+        self.batch = batch or as_policy_batch
         self.decisions: list[dict[str, float]] = []
         fp = critic.config.embedding_fingerprint or {}
         if critic.config.embedding_dim and encoder is None and fp.get("source") != "column":
@@ -116,9 +121,7 @@ class FirstActionRunner:
         if not self.critic.config.embedding_dim:
             return torch.zeros(1, 0)
         if self.encoder is not None:
-            return (
-                torch.as_tensor(self.encoder.encode_observation(as_policy_batch(obs))).float().reshape(1, -1)
-            )
+            return torch.as_tensor(self.encoder.encode_observation(self.batch(obs))).float().reshape(1, -1)
         return torch.as_tensor(np.asarray(obs[self.embedding_key], dtype=np.float32)).reshape(1, -1)
 
     def __call__(self, obs: dict[str, Any]) -> np.ndarray:

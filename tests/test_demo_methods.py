@@ -19,6 +19,7 @@ from deas_vla.critic import Critic, CriticConfig  # noqa: E402
 from deas_vla.data.chunks import ChunkBatch  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes.evaluate import (  # noqa: E402
+    ACTOR,
     METHODS,
     Method,
     MethodInputs,
@@ -76,18 +77,28 @@ def test_mcnemar_matches_scipy_binomtest_and_pairs_outcomes() -> None:
 
 # ---- the method table -------------------------------------------------------------------------------
 def test_method_table_costs_and_selection() -> None:
-    assert list(METHODS)[:5] == ["base", "deas-greedy", "deas-softmax", "iql-h1", "qc"]
-    assert {m.name: m.cost(10) for m in METHODS.values()} == {
-        "base": 1,
-        "deas-greedy": 10,
-        "deas-softmax": 10,
-        "iql-h1": 10,
-        "qc": 10,
-    }
+    assert list(METHODS) == [
+        "base",
+        "filtered-bc",
+        "bc-all",
+        "awr",
+        "iql-h1",
+        "qc",
+        "deas",
+        "deas-softmax",
+        "deas-base",
+        "finetuned",
+        "finetuned-deas",
+    ]
+    costs = {m.name: m.cost(10) for m in METHODS.values()}
+    assert [n for n, c in costs.items() if c == 1] == ["base", "filtered-bc", "bc-all", "awr", "finetuned"]
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
-    # base always comes first; table order, each once
-    assert [m.name for m in select_methods(["qc", "deas-greedy", "qc"])] == ["base", "deas-greedy", "qc"]
-    with pytest.raises(DeasError, match=r"unknown method 'nope' in --methods; valid: base, deas-greedy"):
+    # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy
+    assert {m.name for m in METHODS.values() if m.policy == ACTOR} == {"iql-h1", "qc", "deas", "deas-softmax"}
+    assert METHODS["deas-base"].policy == "base" and METHODS["deas-base"].critic == "deas"
+    # base always comes first; table order, each once; the old name deas-greedy is deas
+    assert [m.name for m in select_methods(["qc", "deas-greedy", "qc"])] == ["base", "qc", "deas"]
+    with pytest.raises(DeasError, match=r"unknown method 'nope' in --methods; valid: base, filtered-bc"):
         select_methods(["base", "nope"])
     with pytest.raises(ValueError, match="selection"):
         Method("x", "x", critic="deas", selection="best")
@@ -116,8 +127,12 @@ def test_build_runner_from_the_table() -> None:
     policy = PolicyHandle(chunk=ScriptedPolicy("Lift"))
     inputs = MethodInputs(policies={"base": policy}, critics={"deas": _critic(), "h1": _critic(1)}, n=4)
     assert isinstance(build_runner(METHODS["base"], inputs), BaseRunner)
-    greedy = build_runner(METHODS["deas-greedy"], inputs)
+    greedy = build_runner(METHODS["deas"], inputs)  # no actor given: over the base policy
     assert isinstance(greedy, SamplerRunner) and greedy.sampler.n == 4
+    actor = PolicyHandle(chunk=ScriptedPolicy("Lift", seed=3))
+    with_actor = MethodInputs(policies={"base": policy, ACTOR: actor}, critics={"deas": _critic()}, n=4)
+    assert build_runner(METHODS["deas"], with_actor).policy is actor.chunk
+    assert build_runner(METHODS["deas-base"], with_actor).policy is policy.chunk
     assert build_runner(METHODS["deas-softmax"], inputs).sampler.selection == "softmax"
     assert isinstance(build_runner(METHODS["iql-h1"], inputs), FirstActionRunner)
     with pytest.raises(DeasError, match=r"method qc needs the 'qc' critic \(have: deas, h1\)"):
@@ -198,11 +213,21 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--methods", "base,nope"], "error: unknown method 'nope' in --methods; valid: base, deas-greedy"),
+        (
+            ["--methods", "base,nope"],
+            "error: unknown method 'nope' in --methods; valid: base, filtered-bc, bc-all",
+        ),
         (["--rounds", "0"], "error: --rounds must be >= 1, got 0"),
-        (["--rounds", "2"], "error: --rounds 2 is not implemented in this version"),
+        (["--rounds", "2"], "error: --rounds 2 needs --policy diffusion --observation state"),
         (["--observation", "rgb"], "error: unknown --observation 'rgb'; valid: state, pixels"),
-        (["--observation", "pixels"], "error: --observation pixels is not implemented in this version"),
+        (["--observation", "pixels"], "error: --observation pixels needs --policy diffusion"),
+        (
+            ["--policy", "diffusion", "--observation", "pixels", "--methods", "qc"],
+            "error: --methods qc: not in the pixel setting",
+        ),
+        (["--methods", "awr"], "error: --methods awr: fine-tuned methods need --policy diffusion"),
+        (["--methods", "finetuned"], "error: --methods finetuned: evaluated by --rounds only"),
+        (["--policy", "diffusion", "--finetune-steps", "0"], "error: --finetune-steps must be >= 1, got 0"),
         (["--qc-samples", "0"], "error: --qc-samples must be >= 1, got 0"),
     ],
 )

@@ -304,7 +304,7 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
         assert critic.config.horizon == h and critic.config.embedding_fingerprint["key"] == ENV_STATE_KEY
     assert Critic.from_pretrained(run / "critic_qc").config.metadata["objective"] == "qc"
     rec = json.loads((run / "results.json").read_text())
-    assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy", "deas-softmax", "iql-h1", "qc"]
+    assert [r["method"] for r in rec["results"]] == ["base", "iql-h1", "qc", "deas", "deas-softmax"]
     assert [r["inference_cost"] for r in rec["results"]] == [1, 3, 3, 3, 3]
     assert all(r["episodes"] == 2 for r in rec["results"])
     assert rec["per_episode"]["base"]["seeds"] == seeds("eval", 2, "Lift")
@@ -328,8 +328,9 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
 
 def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv) -> None:
     from deas_vla import Critic, CriticConfig
-    from deas_vla.recipes.diffusion import DiffusionChunkPolicy, train_diffusion_bc
-    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.diffusion import DiffusionChunkPolicy, train_policy, write_policy_config
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect, successful_episodes
     from deas_vla.recipes.runners import SamplerRunner
     from deas_vla.sampler import ValueGuidedSampler
 
@@ -337,13 +338,24 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
         lift,
         ChunkPolicyRunner(ScriptedPolicy("Lift", ScriptedConfig(noise_scale=0.3))),
         tmp_path / "bc",
-        2,
+        3,
         split="bc",
         policy_name="scripted",
         progress=False,
     )
     assert any(data.successes)
-    path = train_diffusion_bc(data.root, tmp_path / "policy", steps=2, batch_size=8, progress=False)
+    # the BC demos are the successful episodes, cut out by LeRobot's own delete_episodes
+    demos, kept = successful_episodes(data.root, tmp_path / "demos")
+    assert kept == sum(data.successes) and load_rollouts(demos).num_episodes == kept
+    assert successful_episodes(data.root, tmp_path / "demos") == (demos, kept)  # reused
+    config = write_policy_config(tmp_path / "config", state_dim=9, env_dim=10, action_dim=7, horizon=16)
+    path = train_policy(tmp_path / "policy", [demos], 2, policy_config=config, batch_size=8, progress=False)
+    info = json.loads((path / "train_info.json").read_text())
+    assert (
+        info["from"] == "config"
+        and info["steps"] == 2
+        and info["frames"] == sum(n for n, ok in zip(data.lengths, data.successes, strict=True) if ok)
+    )
     policy = DiffusionChunkPolicy(path)
     policy.reseed(0)
     obs = lift.reset(5)
@@ -379,11 +391,11 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
         rc.load_policy(f"lerobot:{tmp_path / 'nothing'}")
     with pytest.raises(DeasError, match="no successful episode"):
         empty = collect(
-            lift,
+            RobosuiteEnv(EnvConfig(task="Lift", max_steps=8)),
             ChunkPolicyRunner(lambda o, n: np.zeros((n, 16, 7), np.float32)),
             tmp_path / "empty",
             1,
             policy_name="idle",
             progress=False,
         )
-        train_diffusion_bc(empty.root, tmp_path / "p2", steps=1, progress=False)
+        successful_episodes(empty.root, tmp_path / "none")

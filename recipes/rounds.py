@@ -1,0 +1,311 @@
+"""``deas-vla demo --rounds K``: rounds of collect -> critic -> fine-tune -> evaluate.
+
+Round 1 is the demo itself. Its best 1x-cost policy (among the evaluated ``base``,
+``filtered-bc``, ``bc-all``, ``awr``) is chosen by success on **dev** seeds (never on the
+evaluation seeds), and evaluated alone and guided by the round's DEAS critic. Round ``k >= 2``, in
+``<run>/round_<k>/``:
+
+1. collect ``--episodes`` rollouts on fresh collection seeds with round ``k-1``'s policy guided by
+   round ``k-1``'s DEAS critic (best-of-N, greedy);
+2. retrain the DEAS critic on all rollouts so far (round 1's and every guided collection, merged
+   with LeRobot's ``merge_datasets``);
+3. fine-tune round ``k-1``'s policy with ``finetune`` on the BC demos + this round's guided
+   rollouts: ``--round-mode awr`` (weights from the new critic's advantages) or ``filtered``
+   (the successful guided rollouts, plain BC): the guided behaviour distilled into the weights;
+4. evaluate the fine-tuned policy alone (1x) and guided by the new critic (Nx) on the same
+   evaluation seeds as round 1 (paired with round 1's ``base``).
+
+Every step is a stage of the round's folder (:mod:`deas_vla.recipes.stages`): a rerun reuses what
+is finished, so an interrupted round resumes from its last finished stage; the evaluation of a
+round is kept in ``eval.json``. Writes ``rounds_success.png`` (success per round, both curves,
+95% Wilson intervals) and ``rounds.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deas_vla.recipes.stats import MethodResult
+
+ONE_X = ("base", "filtered-bc", "bc-all", "awr")
+ROUND_METHODS = ("finetuned", "finetuned-deas")
+
+
+def _save_results(path: Path, results: Sequence[MethodResult]) -> None:
+    path.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=2))
+
+
+def _load_results(path: Path) -> list[MethodResult] | None:
+    if not path.is_file():
+        return None
+    return [MethodResult(**r) for r in json.loads(path.read_text())]
+
+
+def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[int], cache: Path) -> list:
+    from deas_vla.recipes.evaluate import select_methods
+    from deas_vla.recipes.parallel import evaluate_all
+
+    done = _load_results(cache)
+    if done is not None and [r.name for r in done] == list(names) and done[0].seeds == list(eval_seeds):
+        return done
+    methods = select_methods(names, reference=names[0])
+    results, _, _ = evaluate_all(
+        _build,
+        spec,
+        methods,
+        eval_seeds,
+        cfg.n,
+        workers=cfg.workers,
+        threads=cfg.threads,
+        progress=cfg.progress,
+        reference=names[0],
+    )
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    _save_results(cache, results)
+    return results
+
+
+def _build(spec: Any) -> Any:
+    from deas_vla.recipes.demo import build_workbench
+
+    return build_workbench(spec)
+
+
+def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
+    """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
+    from deas_vla.recipes.demo import bench_spec
+    from deas_vla.recipes.robosuite_env import seeds
+
+    names = [n for n in ONE_X if n in cfg.methods]
+    t0 = time.perf_counter()
+    cache = cfg.run_dir / "round_1" / "selection" / "results.json"
+    reused = cache.is_file()
+    dev = seeds("dev", cfg.eval_episodes, cfg.task)
+    results = _evaluate(cfg, bench_spec(cfg, tuple(names), trace=False), names, dev, cache)
+    timer.done("round 1: choose the best 1x policy on dev seeds", t0, reused=reused)
+    best = max(results, key=lambda r: (r.k, -names.index(r.name)))
+    return best.name, results
+
+
+def run_rounds(
+    cfg: Any, env: Any, timer: Any, round1: Sequence[MethodResult], eval_seeds: Sequence[int]
+) -> dict[str, Any]:
+    """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
+    from deas_vla import Critic
+    from deas_vla.recipes.demo import (
+        CRITIC_STAGES,
+        bench_spec,
+        policy_handle,
+        policy_sources,
+        score_stage,
+        train_stage_critic,
+    )
+    from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy
+    from deas_vla.recipes.report import format_table
+    from deas_vla.recipes.robosuite_env import seeds
+    from deas_vla.recipes.rollouts import any_success, collect, merged_dataset, successful_episodes
+    from deas_vla.recipes.runners import SamplerRunner
+    from deas_vla.recipes.stages import prepare_stages
+    from deas_vla.sampler import ValueGuidedSampler
+
+    run = cfg.run_dir
+    base = next(r for r in round1 if r.name == "base")
+    sources = policy_sources(cfg)
+    chain = {
+        "demo": cfg.stage_settings(),
+        "methods": list(cfg.methods),
+        "n": cfg.n,
+        "round_mode": cfg.round_mode,
+        "eval_episodes": cfg.eval_episodes,
+        "eval_split": cfg.eval_split,
+    }
+    stage_names = ["selection", "rollouts", "rollouts_success", "all_rollouts", "critic_h16", "scores"]
+    stage_names += ["policy", "eval"]
+    prepare_stages(run / "round_1", {name: {**chain, "round": 1} for name in stage_names})
+    first, selection = choose_first_policy(cfg, timer)
+    chain["first"] = first
+    policy_dir, critic_dir = Path(sources[first]), run / CRITIC_STAGES["deas"]
+    rounds: list[dict[str, Any]] = []
+    all_rollouts = [run / "rollouts"]
+    for k in range(1, cfg.rounds + 1):
+        rdir = run / f"round_{k}"
+        if k > 1:
+            prepare_stages(rdir, {name: {**chain, "round": k} for name in stage_names})
+        info: dict[str, Any] = {"round": k}
+        if k == 1:
+            info.update(policy=first, collected_with=cfg.policy, policy_dir=str(policy_dir))
+        else:
+            # 1. collect with round k-1's policy guided by round k-1's critic
+            t0 = time.perf_counter()
+            handle = policy_handle(str(policy_dir), cfg.task, cfg.seed)
+            sampler = ValueGuidedSampler(
+                handle.sampler_policy,
+                Critic.from_pretrained(critic_dir),
+                n=cfg.n,
+                selection="greedy",
+                **handle.adapter_kwargs,
+            )
+            runner = SamplerRunner(sampler, handle.chunk, batch=handle.batch)
+            ep_seeds = seeds("collect", cfg.episodes * k, cfg.task)[cfg.episodes * (k - 1) :]
+            col = collect(
+                env,
+                runner,
+                rdir / "rollouts",
+                cfg.episodes,
+                policy_name=f"round-{k}-guided",
+                progress=cfg.progress,
+                desc=f"round {k}: collect (guided)",
+                episode_seeds=ep_seeds,
+            )
+            timer.done(f"round {k}: collect guided rollouts", t0, reused=col.resumed_from >= cfg.episodes)
+            all_rollouts.append(rdir / "rollouts")
+            # 2. the critic on all rollouts so far
+            t0 = time.perf_counter()
+            new_critic = rdir / "critic_h16"
+            reused = (new_critic / "eval.json").is_file()
+            merged = merged_dataset(all_rollouts, rdir / "all_rollouts")
+            train_stage_critic(cfg, merged, "deas", out=new_critic)
+            timer.done(
+                f"round {k}: train DEAS critic on all {len(all_rollouts)} collections", t0, reused=reused
+            )
+            # 3. fine-tune round k-1's policy on the guided rollouts
+            t0 = time.perf_counter()
+            out = rdir / "policy"
+            reused = (out / TRAIN_INFO).is_file()
+            common = dict(policy=policy_dir, lr=cfg.finetune_lr, seed=cfg.seed, progress=cfg.progress)
+            demos = run / "bc_demos"
+            if cfg.round_mode == "awr":
+                scores = score_stage(cfg, rdir / "rollouts", new_critic, rdir / "scores")
+                train_policy(
+                    out, [demos, rdir / "rollouts"], cfg.finetune_steps, scores=[scores], mode="awr", **common
+                )
+            else:
+                sets = [demos]
+                if any_success(rdir / "rollouts"):
+                    sets.append(successful_episodes(rdir / "rollouts", rdir / "rollouts_success")[0])
+                train_policy(out, sets, cfg.finetune_steps, mode="bc", **common)
+            timer.done(f"round {k}: fine-tune ({cfg.round_mode})", t0, reused=reused)
+            info.update(
+                policy=f"round {k - 1}'s policy fine-tuned ({cfg.round_mode}) on the guided rollouts",
+                collected_with=f"round {k - 1}'s policy + DEAS best-of-{cfg.n}",
+                guided_collection_success=col.success_rate,
+                policy_dir=str(out),
+            )
+            policy_dir, critic_dir = out, new_critic
+        # 4. evaluate alone and guided (paired with round 1's base on the same seeds)
+        t0 = time.perf_counter()
+        cache = rdir / "eval" / "results.json"
+        reused = cache.is_file()
+        spec = bench_spec(
+            cfg,
+            ROUND_METHODS,
+            policies={"base": sources["base"], "finetuned": str(policy_dir)},
+            critics={"deas": str(critic_dir)},
+            trace=False,
+        )
+        results = _evaluate(cfg, spec, ROUND_METHODS, eval_seeds, cache)
+        timer.done(f"round {k}: evaluate", t0, reused=reused)
+        info["results"] = [base, *results]
+        rounds.append(info)
+
+    tables = []
+    for info in rounds:
+        title = f"round {info['round']}: {info['policy']} (collected with {info['collected_with']})"
+        tables.append(format_table(info["results"], title=title))
+    table = "\n\n".join(tables)
+    summary = summary_table(rounds)
+    plot = plot_rounds(rounds, run / "rounds_success.png", f"{cfg.task}, {cfg.policy}: success per round")
+    record = {
+        "first_policy": first,
+        "selection_dev": [r.summary() for r in selection],
+        "rounds": [
+            {
+                **{k: v for k, v in info.items() if k != "results"},
+                "results": [r.summary() for r in info["results"]],
+                "per_episode": {r.name: r.successes for r in info["results"]},
+            }
+            for info in rounds
+        ],
+    }
+    (run / "rounds.json").write_text(json.dumps(record, indent=2))
+    sel = ", ".join(f"{r.name} {100 * r.rate:.1f}%" for r in selection)
+    markdown = [
+        "## Rounds",
+        "",
+        f"Round 1's best 1x policy, chosen on {cfg.eval_episodes} dev seeds ({sel}): **{first}**. "
+        f"Rounds >= 2 fine-tune with `--round-mode {cfg.round_mode}`.",
+        "",
+        "```",
+        summary,
+        "",
+        table,
+        "```",
+        "",
+        f"![success per round]({plot.name})",
+        "",
+    ]
+    return {
+        "table": summary + "\n\n" + table,
+        "markdown": "\n".join(markdown),
+        "paths": {"rounds_plot": plot, "rounds": run / "rounds.json"},
+        "first": first,
+        "rounds": rounds,
+    }
+
+
+def summary_table(rounds: Sequence[dict[str, Any]]) -> str:
+    """One line per round: the fine-tuned policy alone and guided, with intervals and McNemar p vs base."""
+    from deas_vla.recipes.stats import comparisons
+
+    header = f"{'round':>5}  {'fine-tuned alone (1x)':>30}  {'fine-tuned + DEAS best-of-N (Nx)':>34}"
+    lines = [header, "-" * len(header)]
+    for info in rounds:
+        res = {r.name: r for r in info["results"]}
+        comp = comparisons(info["results"])
+        cells = []
+        for name in ROUND_METHODS:
+            r = res[name]
+            lo, hi = r.interval
+            p = comp[name]["mcnemar_p"]
+            cells.append(f"{100 * r.rate:5.1f}% [{100 * lo:4.1f}, {100 * hi:4.1f}] p={p:.3f}")
+        lines.append(f"{info['round']:>5}  {cells[0]:>30}  {cells[1]:>34}")
+    return "\n".join(lines)
+
+
+def plot_rounds(rounds: Sequence[dict[str, Any]], path: Path, title: str) -> Path:
+    """Success per round of the fine-tuned policy alone and guided, with 95% Wilson intervals."""
+    from deas_vla.recipes.report import _plt
+
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    x = np.array([info["round"] for info in rounds])
+    labels = {"finetuned": "fine-tuned alone (1x)", "finetuned-deas": "fine-tuned + DEAS best-of-N (Nx)"}
+    for (name, label), color in zip(labels.items(), ("tab:blue", "tab:green"), strict=True):
+        rs = [next(r for r in info["results"] if r.name == name) for info in rounds]
+        rate = np.array([r.rate for r in rs])
+        ci = np.array([r.interval for r in rs])
+        ax.errorbar(
+            x,
+            100 * rate,
+            yerr=100 * np.stack([rate - ci[:, 0], ci[:, 1] - rate]),
+            marker="o",
+            capsize=5,
+            color=color,
+            label=label,
+        )
+    base = rounds[0]["results"][0]
+    ax.axhline(100 * base.rate, color="tab:gray", ls="--", label=f"base ({100 * base.rate:.1f}%)")
+    ax.set(xlabel="round", ylabel="success rate (%) with 95% Wilson CI", ylim=(0, 105), title=title)
+    ax.set_xticks(x)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

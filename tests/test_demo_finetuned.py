@@ -1,0 +1,109 @@
+"""The demo's paper protocol on a real (tiny) LeRobot Diffusion base policy and real robosuite:
+BC demos = the successful scripted episodes, the base trained by ``finetune`` from a fresh config,
+the rollouts scored by the DEAS critic, ``filtered-bc`` / ``bc-all`` / ``awr`` fine-tuned from the
+base checkpoint, the RL methods over the ``bc-all`` actor, and ``--rounds 2`` (guided collection,
+critic on all rollouts, fine-tune, evaluate) resuming from its last finished stage."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("robosuite")
+pytest.importorskip("lerobot")
+pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
+
+
+def _cfg(tmp_path: Path, **kw):
+    from deas_vla.recipes.demo import DemoConfig
+
+    return DemoConfig(
+        policy="diffusion",
+        quick=True,
+        output=str(tmp_path / "demo"),
+        episodes=3,
+        eval_episodes=2,
+        bc_episodes=3,
+        bc_steps=3,
+        finetune_steps=2,
+        critic_steps=3,
+        critic_width=32,
+        critic_depth=1,
+        batch_size=16,
+        n=3,
+        qc_samples=2,
+        workers=1,
+        progress=False,
+        **kw,
+    )
+
+
+def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
+    from deas_vla import Critic
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.demo import demo_command, run_demo
+    from deas_vla.score import read_scores
+
+    cfg = _cfg(tmp_path, rounds=2)
+    assert "--rounds 2" in demo_command(cfg)
+    out = run_demo(cfg)
+    run = out["run_dir"]
+    # the BC demos are the successful scripted episodes only
+    bc = json.loads((run / "bc_rollouts" / "meta" / "deas_collection.json").read_text())
+    demos = load_rollouts(run / "bc_demos")
+    assert demos.num_episodes == sum(bc["successes"]) >= 1
+    # the base policy and every fine-tune are `finetune` outputs (LeRobot checkpoints)
+    base = json.loads((run / "diffusion_policy" / "train_info.json").read_text())
+    assert base["from"] == "config" and base["datasets"] == [str(run / "bc_demos")]
+    for folder, mode in (("policy_bc_all", "bc"), ("policy_filtered_bc", "bc"), ("policy_awr", "awr")):
+        info = json.loads((run / folder / "train_info.json").read_text())
+        assert info["from"] == str(run / "diffusion_policy") and info["mode"] == mode, folder
+        assert (run / folder / "model.safetensors").is_file()
+    assert json.loads((run / "policy_awr" / "train_info.json").read_text())["scores"] == [str(run / "scores")]
+    scores = read_scores(run / "scores")
+    assert scores.num_frames == load_rollouts(run / "rollouts").num_frames
+    # the QC critic's policy chunks come from the actor (bc-all)
+    assert json.loads((run / "critic_qc" / "policy_chunks.json").read_text())["frames"] > 0
+    rec = json.loads((run / "results.json").read_text())
+    assert [(r["method"], r["inference_cost"]) for r in rec["results"]] == [
+        ("base", 1),
+        ("filtered-bc", 1),
+        ("bc-all", 1),
+        ("awr", 1),
+        ("iql-h1", 3),
+        ("qc", 3),
+        ("deas", 3),
+        ("deas-softmax", 3),
+        ("deas-base", 3),
+    ]
+    report = (run / "report.md").read_text()
+    assert "fine-tuned policies" in report and "## Rounds" in report
+    # rounds: round 2 collected with round 1's policy guided, retrained on both collections
+    rounds = json.loads((run / "rounds.json").read_text())
+    assert rounds["first_policy"] in ("base", "filtered-bc", "bc-all", "awr")
+    assert [r["round"] for r in rounds["rounds"]] == [1, 2]
+    assert [r["method"] for r in rounds["rounds"][1]["results"]] == ["base", "finetuned", "finetuned-deas"]
+    r2 = run / "round_2"
+    assert load_rollouts(r2 / "rollouts").num_episodes == 3
+    assert load_rollouts(r2 / "all_rollouts").num_episodes == 6
+    assert Critic.from_pretrained(r2 / "critic_h16").config.horizon == 16
+    info = json.loads((r2 / "policy" / "train_info.json").read_text())
+    assert info["mode"] == "awr" and info["scores"] == [str(r2 / "scores")]
+    assert (run / "rounds_success.png").read_bytes()[:4] == b"\x89PNG"
+    assert "fine-tuned alone (1x)" in out["table"] and "round 2:" in out["table"]
+    # an interrupted round resumes from its last finished stage: nothing before the fine-tune is redone
+    stamps = {
+        p: (r2 / p).stat().st_mtime_ns for p in ("rollouts/meta/info.json", "critic_h16/model.safetensors")
+    }
+    (r2 / "policy" / "train_info.json").unlink()
+    (r2 / "eval" / "results.json").unlink()
+    base_stamp = (run / "policy_awr" / "model.safetensors").stat().st_mtime_ns
+    again = run_demo(cfg)
+    assert {p: (r2 / p).stat().st_mtime_ns for p in stamps} == stamps
+    assert (run / "policy_awr" / "model.safetensors").stat().st_mtime_ns == base_stamp
+    assert (r2 / "policy" / "train_info.json").is_file()
+    first = json.loads((run / "rounds.json").read_text())["rounds"][0]["per_episode"]
+    assert first == rounds["rounds"][0]["per_episode"]
+    assert again["rounds"]["first"] == rounds["first_policy"]
