@@ -115,7 +115,10 @@ class DemoConfig(ExecutorOptions):
     temperature: float = option(1.0, help="softmax temperature")
     max_steps: int | None = option(None, help="episode time limit (default: per task)")
     camera: str = option("agentview", help="robosuite camera of --observation pixels")
-    camera_size: int = option(84, help="camera image size in pixels (>= 32) of --observation pixels")
+    camera_size: int | None = option(
+        None, help="camera image size in pixels (>= 32) of --observation pixels (quick 64, full 84)"
+    )
+    bc_batch_size: int | None = option(None, help="diffusion BC batch size (64; quick pixels 32)")
     threads: int = option(1, help="torch CPU threads per process")
     workers: int = option(2, help="evaluation processes")
     seed: int = option(0, help="training seed")
@@ -188,6 +191,18 @@ class DemoConfig(ExecutorOptions):
             "critic_width": 256,
             "critic_depth": 3,
         }
+        if pixels:  # LeRobot's ResNet-18 on CPU: ~0.25 s per BC step at 64 px, batch 32
+            quick |= {
+                "episodes": 60,
+                "eval_episodes": 30,
+                "bc_steps": 1500,
+                "camera_size": 64,
+                "bc_batch_size": 32,
+            }
+            full |= {"bc_steps": 6000, "camera_size": 84, "bc_batch_size": 64}
+        else:
+            quick |= {"camera_size": 84, "bc_batch_size": 64}
+            full |= {"camera_size": 84, "bc_batch_size": 64}
         preset = quick if self.quick else full
         out = dataclasses.replace(
             self, methods=names, **{k: v for k, v in preset.items() if getattr(self, k) is None}
@@ -269,6 +284,8 @@ class DemoConfig(ExecutorOptions):
             env |= {"camera": self.camera, "camera_size": self.camera_size}
         demos = env | {"bc_episodes": self.bc_episodes}
         bc = {**demos, "bc_steps": self.bc_steps, "horizon": self.horizon, "trainer": "finetune"}
+        if self.bc_batch_size != 64:  # (runs made before this option keep their stages)
+            bc["bc_batch_size"] = self.bc_batch_size
         rollouts = {**(bc if self.policy == "diffusion" else env), "episodes": self.episodes}
         critic = {
             **rollouts,
@@ -532,6 +549,7 @@ def _collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str
         cfg.bc_steps,
         policy_config=config,
         mode="bc",
+        batch_size=cfg.bc_batch_size,
         seed=cfg.seed,
         progress=cfg.progress,
     )
