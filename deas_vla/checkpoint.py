@@ -10,7 +10,6 @@ tensors.
 
 from __future__ import annotations
 
-import errno
 import json
 import math
 import os
@@ -175,12 +174,6 @@ def checkpoints_newest_first(root: str | os.PathLike) -> list[Path]:
     return sorted((p for p in root.glob("step-*") if (p / "state.json").is_file()), reverse=True)
 
 
-def latest_checkpoint(root: str | os.PathLike) -> Path | None:
-    """The newest checkpoint folder under ``root`` (complete or not: see :func:`load_latest`), or ``None``."""
-    found = checkpoints_newest_first(root)
-    return found[0] if found else None
-
-
 def sweep_temporaries(*folders: str | os.PathLike) -> list[Path]:
     """Remove what a killed write left behind (``.tmp-step-*`` folders, ``.<name>.*.tmp`` files)."""
     removed = []
@@ -261,10 +254,6 @@ def load_latest(
     if problems:
         raise DeasError(f"{root}: no usable checkpoint to resume from: " + "; ".join(problems))
     return None
-
-
-def is_disk_full(exc: BaseException) -> bool:
-    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def check_resume(

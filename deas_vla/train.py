@@ -37,7 +37,7 @@ from deas_vla.checkpoint import (
     save_checkpoint,
     sweep_temporaries,
 )
-from deas_vla.config import Command, option
+from deas_vla.config import Command, option, to_dict
 from deas_vla.critic import Critic, CriticConfig
 from deas_vla.data.chunks import ChunkIndex
 from deas_vla.data.episodes import Rollouts
@@ -137,8 +137,6 @@ class TrainConfig(DatasetOptions):
             raise DeasError("--dataset is required")
 
     def to_dict(self) -> dict[str, Any]:
-        from deas_vla.config import to_dict
-
         return to_dict(self)
 
 

@@ -33,11 +33,11 @@ from tests.test_embeddings import (  # noqa: E402
 )
 
 
-class Counting(Encoder):
-    """Delegates to ``inner``, counts calls and raises KeyboardInterrupt on call ``interrupt_at`` (a Ctrl-C)."""
+class Delegating(Encoder):
+    """An encoder that reads what ``inner`` reads and has its dim and fingerprint."""
 
-    def __init__(self, inner: Encoder, interrupt_at: int | None = None) -> None:
-        self.inner, self.calls, self.interrupt_at = inner, 0, interrupt_at
+    def __init__(self, inner: Encoder) -> None:
+        self.inner = inner
         self.image_keys, self.state_keys, self.reads_task = (
             inner.image_keys,
             inner.state_keys,
@@ -51,6 +51,14 @@ class Counting(Encoder):
     @property
     def fingerprint(self) -> dict:
         return self.inner.fingerprint
+
+
+class Counting(Delegating):
+    """Delegates to ``inner``, counts calls and raises KeyboardInterrupt on call ``interrupt_at`` (a Ctrl-C)."""
+
+    def __init__(self, inner: Encoder, interrupt_at: int | None = None) -> None:
+        super().__init__(inner)
+        self.calls, self.interrupt_at = 0, interrupt_at
 
     def encode(self, images, tasks, state=None):
         self.calls += 1
@@ -272,24 +280,12 @@ def test_state_encoder_on_hdf5(robomimic_hdf5, tmp_path) -> None:
 
 
 # ---- values, observations, precision and meta.json that the cache must not accept (issue 10) ----
-class Poisoned(Encoder):
+class Poisoned(Delegating):
     """``inner``'s features with NaN in row ``row`` of every batch that has such a row."""
 
     def __init__(self, inner: Encoder, row: int) -> None:
-        self.inner, self.row = inner, row
-        self.image_keys, self.state_keys, self.reads_task = (
-            inner.image_keys,
-            inner.state_keys,
-            inner.reads_task,
-        )
-
-    @property
-    def dim(self) -> int:
-        return self.inner.dim
-
-    @property
-    def fingerprint(self) -> dict:
-        return self.inner.fingerprint
+        super().__init__(inner)
+        self.row = row
 
     def encode(self, images, tasks, state=None):
         out = self.inner.encode(images, tasks, state).clone()
