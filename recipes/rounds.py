@@ -27,6 +27,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Sequence
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -66,6 +67,7 @@ def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[in
         threads=cfg.threads,
         progress=cfg.progress,
         reference=names[0],
+        executor=cfg,
     )
     cache.parent.mkdir(parents=True, exist_ok=True)
     _save_results(cache, results)
@@ -73,15 +75,54 @@ def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[in
 
 
 def _build(spec: Any) -> Any:
-    from deas_vla.recipes.demo import build_workbench
+    from deas_vla.recipes.workbench import build_workbench
 
     return build_workbench(spec)
 
 
+class GuidedRunner:
+    """The collection policy of a round: the policy folder ``policy_dir`` guided by the critic folder
+    ``critic_dir`` (best-of-``n``, greedy), built on first use. It pickles as its folders, so each
+    Ray worker of ``--executor ray`` loads its own copy.
+    """
+
+    def __init__(self, policy_dir: str, critic_dir: str, n: int, task: str, seed: int) -> None:
+        self.args = (policy_dir, critic_dir, n, task, seed)
+        self._runner: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {"args": self.args, "_runner": None}
+
+    def _built(self) -> Any:
+        if self._runner is None:
+            from deas_vla import Critic
+            from deas_vla.recipes.runners import SamplerRunner
+            from deas_vla.recipes.workbench import policy_handle
+            from deas_vla.sampler import ValueGuidedSampler
+
+            policy_dir, critic_dir, n, task, seed = self.args
+            handle = policy_handle(policy_dir, task, seed)
+            sampler = ValueGuidedSampler(
+                handle.sampler_policy,
+                Critic.from_pretrained(critic_dir),
+                n=n,
+                selection="greedy",
+                **handle.adapter_kwargs,
+            )
+            self._runner = SamplerRunner(sampler, handle.chunk, batch=handle.batch)
+        return self._runner
+
+    def reset(self, seed: int) -> None:
+        self._built().reset(seed)
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+        return self._built()(obs)
+
+
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
     """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
-    from deas_vla.recipes.demo import bench_spec
     from deas_vla.recipes.robosuite_env import seeds
+    from deas_vla.recipes.workbench import bench_spec
 
     names = [n for n in ONE_X if n in cfg.methods]
     t0 = time.perf_counter()
@@ -98,22 +139,15 @@ def run_rounds(
     cfg: Any, env: Any, timer: Any, round1: Sequence[MethodResult], eval_seeds: Sequence[int]
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
-    from deas_vla import Critic
-    from deas_vla.recipes.demo import (
-        CRITIC_STAGES,
-        bench_spec,
-        policy_handle,
-        policy_sources,
-        score_stage,
-        train_stage_critic,
-    )
+    from deas_vla.recipes.demo_config import CRITIC_STAGES
+    from deas_vla.recipes.demo_stages import score_stage, train_stage_critic
     from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy
+    from deas_vla.recipes.parallel import episode_source
     from deas_vla.recipes.report import format_table
-    from deas_vla.recipes.robosuite_env import seeds
+    from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
     from deas_vla.recipes.rollouts import any_success, collect, merged_dataset, successful_episodes
-    from deas_vla.recipes.runners import SamplerRunner
     from deas_vla.recipes.stages import prepare_stages
-    from deas_vla.sampler import ValueGuidedSampler
+    from deas_vla.recipes.workbench import bench_spec, policy_sources
 
     run = cfg.run_dir
     base = next(r for r in round1 if r.name == "base")
@@ -144,15 +178,7 @@ def run_rounds(
         else:
             # 1. collect with round k-1's policy guided by round k-1's critic
             t0 = time.perf_counter()
-            handle = policy_handle(str(policy_dir), cfg.task, cfg.seed)
-            sampler = ValueGuidedSampler(
-                handle.sampler_policy,
-                Critic.from_pretrained(critic_dir),
-                n=cfg.n,
-                selection="greedy",
-                **handle.adapter_kwargs,
-            )
-            runner = SamplerRunner(sampler, handle.chunk, batch=handle.batch)
+            runner = GuidedRunner(str(policy_dir), str(critic_dir), cfg.n, cfg.task, cfg.seed)
             ep_seeds = seeds("collect", cfg.episodes * k, cfg.task)[cfg.episodes * (k - 1) :]
             col = collect(
                 env,
@@ -163,6 +189,9 @@ def run_rounds(
                 progress=cfg.progress,
                 desc=f"round {k}: collect (guided)",
                 episode_seeds=ep_seeds,
+                episode_source=episode_source(
+                    cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
+                ),
             )
             timer.done(f"round {k}: collect guided rollouts", t0, reused=col.resumed_from >= cfg.episodes)
             all_rollouts.append(rdir / "rollouts")

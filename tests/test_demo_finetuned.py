@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 
 def _cfg(tmp_path: Path, **kw):
-    from deas_vla.recipes.demo import DemoConfig
+    from deas_vla.recipes.demo_config import DemoConfig
 
     return DemoConfig(
         policy="diffusion",
@@ -107,3 +107,22 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     first = json.loads((run / "rounds.json").read_text())["rounds"][0]["per_episode"]
     assert first == rounds["rounds"][0]["per_episode"]
     assert again["rounds"]["first"] == rounds["first_policy"]
+
+    # the round's guided collection policy pickles as its folders (what --executor ray sends to each
+    # worker), and the copy, loaded there, acts as the original does
+    import pickle
+
+    import numpy as np
+
+    from deas_vla.recipes.robosuite_env import RobosuiteEnv, run_episode
+    from deas_vla.recipes.rounds import GuidedRunner
+
+    env = RobosuiteEnv(cfg.resolved().env_config())
+    runner = GuidedRunner(str(run / "policy_awr"), str(r2 / "critic_h16"), n=3, task="Lift", seed=0)
+    runner.reset(7)
+    ep = run_episode(env, runner, 7, record=False)
+    blob = pickle.dumps(runner)
+    assert b"policy_awr" in blob and len(blob) < 4096  # folders, not weights
+    copy = pickle.loads(blob)
+    copy.reset(7)
+    np.testing.assert_allclose(run_episode(env, copy, 7, record=False).actions, ep.actions, atol=1e-6)

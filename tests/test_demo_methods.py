@@ -243,7 +243,8 @@ def test_demo_refuses_bad_options_with_one_error_line(
 
 
 def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
-    from deas_vla.recipes.demo import DemoConfig, demo_command, run_demo
+    from deas_vla.recipes.demo import demo_command, run_demo
+    from deas_vla.recipes.demo_config import DemoConfig
 
     cfg = DemoConfig(
         quick=True,

@@ -280,7 +280,8 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
 def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     from deas_vla import Critic
     from deas_vla.data.load import load_rollouts
-    from deas_vla.recipes.demo import DemoConfig, run_demo
+    from deas_vla.recipes.demo import run_demo
+    from deas_vla.recipes.demo_config import DemoConfig
 
     cfg = DemoConfig(
         quick=True,

@@ -1,0 +1,118 @@
+"""What every evaluation process builds for the demo: the env, the policies and critics by name,
+and one runner per method (:func:`build_workbench`, from a picklable :class:`BenchSpec`).
+
+Shared by the demo's evaluation and its rounds (:mod:`deas_vla.recipes.rounds`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from deas_vla.recipes.demo_config import CRITIC_STAGES, FINETUNED, DemoConfig
+from deas_vla.recipes.evaluate import ACTOR, select_methods
+from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig, RobosuiteEnv
+
+
+@dataclass
+class BenchSpec:
+    """What an evaluation process builds: the env, the policies (name -> ``scripted`` or a LeRobot
+    checkpoint folder), the critics (name -> folder), the methods, and whether V is traced."""
+
+    env: EnvConfig
+    task: str
+    seed: int
+    policies: dict[str, str]
+    critics: dict[str, str]
+    methods: tuple[str, ...]
+    n: int
+    temperature: float
+    trace: bool = True
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def policy_handle(source: str, task: str, seed: int) -> Any:
+    """A :class:`~deas_vla.recipes.evaluate.PolicyHandle` of ``scripted`` or a diffusion checkpoint folder."""
+    from deas_vla.recipes.evaluate import PolicyHandle
+
+    if source == "scripted":
+        from deas_vla.recipes.scripted import ScriptedPolicy
+
+        return PolicyHandle(chunk=ScriptedPolicy(task, seed=seed))
+    from deas_vla.recipes.diffusion import DiffusionChunkPolicy
+    from deas_vla.recipes.robosuite_env import lerobot_policy_batch
+
+    policy = DiffusionChunkPolicy(source)
+    return PolicyHandle(
+        chunk=policy,
+        sampler_policy=policy.policy,
+        adapter_kwargs={"preprocessor": policy.preprocessor, "postprocessor": policy.postprocessor},
+        batch=lerobot_policy_batch,
+    )
+
+
+def policy_sources(cfg: DemoConfig) -> dict[str, str]:
+    """Name -> source of every policy the chosen methods run, the actor under :data:`ACTOR`."""
+    run = cfg.run_dir
+    out = {"base": "scripted" if cfg.policy == "scripted" else str(run / "diffusion_policy")}
+    for name in cfg.policies_needed():
+        if name in FINETUNED:
+            out[name] = str(run / FINETUNED[name])
+    if cfg.fine_tunes:
+        out[ACTOR] = out["bc-all"]
+    return out
+
+
+def base_policy(cfg: DemoConfig) -> Any:
+    """The base policy as a :class:`~deas_vla.recipes.evaluate.PolicyHandle`, from ``cfg.run_dir``."""
+    return policy_handle(policy_sources(cfg)["base"], cfg.task, cfg.seed)
+
+
+def build_workbench(spec: BenchSpec) -> Any:
+    """The env and one runner per method of ``spec`` (run in each evaluation process); V is traced
+    with the DEAS critic when ``spec.trace``."""
+    from deas_vla import Critic
+    from deas_vla.recipes.evaluate import MethodInputs, build_runners
+    from deas_vla.recipes.parallel import Workbench
+
+    env = RobosuiteEnv(spec.env)
+    critics = {name: Critic.from_pretrained(path) for name, path in spec.critics.items()}
+    handles: dict[str, Any] = {}
+    loaded: dict[str, Any] = {}
+    for name, source in spec.policies.items():
+        if source not in loaded:
+            loaded[source] = policy_handle(source, spec.task, spec.seed)
+        handles[name] = loaded[source]
+    base = handles["base"]
+
+    def encoder_for(critic: Any) -> Any:
+        fp = critic.config.embedding_fingerprint or {}
+        if fp.get("source") != "policy":
+            return None
+        from deas_vla.embeddings.policy import PolicyEncoder
+
+        return PolicyEncoder(base.sampler_policy, **base.adapter_kwargs)
+
+    inputs = MethodInputs(
+        policies=handles, critics=critics, n=spec.n, temperature=spec.temperature, encoder_for=encoder_for
+    )
+    runners = build_runners(select_methods(spec.methods, reference=spec.methods[0]), inputs)
+    trace = critics.get("deas") if spec.trace else None
+    return Workbench(env, runners, trace_critic=trace, embedding_key=ENV_STATE_KEY)
+
+
+def bench_spec(cfg: DemoConfig, methods: tuple[str, ...] | None = None, **over: Any) -> BenchSpec:
+    """The :class:`BenchSpec` of the chosen methods of ``cfg`` (``over`` replaces fields)."""
+    spec = BenchSpec(
+        env=cfg.env_config(),
+        task=cfg.task,
+        seed=cfg.seed,
+        policies=policy_sources(cfg),
+        critics={name: str(cfg.run_dir / CRITIC_STAGES[name]) for name in cfg.critics_needed()},
+        methods=tuple(methods or cfg.methods),
+        n=cfg.n,
+        temperature=cfg.temperature,
+        trace=not cfg.pixels,
+    )
+    return dataclasses.replace(spec, **over)
