@@ -155,7 +155,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         else "the object poses (observation.environment_state)"
     )
     critic_lines = {
-        "deas": f"DEAS H={cfg.horizon} on {critic_input}, gamma1=0.9, gamma2=0.99, expectile 0.7, per-step cost "
+        "deas": f"DEAS H={cfg.horizon} on {critic_input}, gamma1=0.9, gamma2=0.99, expectile {cfg.expectile}, per-step cost "
         f"reward, {cfg.critic_steps} steps x batch {cfg.batch_size}, MLP {cfg.critic_depth}x{cfg.critic_width}",
         "h1": "H=1 critic: the same trainer with H=1",
         "qc": f"QC critic: the same network, data and steps, its target bootstrapping from the max over "

@@ -74,16 +74,20 @@ FULL: dict[str, Any] = {
     "camera_size": 84,
     "bc_batch_size": 64,
 }
-#: ``--observation pixels`` on top of them: LeRobot's ResNet-18 on CPU takes ~0.25 s per BC step
-#: at 64 px, batch 32
-QUICK_PIXELS: dict[str, Any] = {
-    "episodes": 60,
-    "eval_episodes": 30,
-    "bc_steps": 1500,
-    "camera_size": 64,
-    "bc_batch_size": 32,
+#: per setting (``scripted``, ``diffusion``, ``pixels``), on top of them. Quick scripted: 200
+#: rollouts and 150 evaluation episodes (chosen on dev seeds: with 100 rollouts and 40 episodes the
+#: table could not carry its claim); pixels: LeRobot's ResNet-18 on CPU takes ~0.25 s per BC step at
+#: 64 px, batch 32
+QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
+    "scripted": {"episodes": 200, "eval_episodes": 150},
+    "diffusion": {},
+    "pixels": {"episodes": 60, "eval_episodes": 30, "bc_steps": 1500, "camera_size": 64, "bc_batch_size": 32},
 }
-FULL_PIXELS: dict[str, Any] = {"bc_steps": 6000, "camera_size": 84, "bc_batch_size": 64}
+FULL_BY_SETTING: dict[str, dict[str, Any]] = {
+    "scripted": {},
+    "diffusion": {},
+    "pixels": {"bc_steps": 6000, "camera_size": 84, "bc_batch_size": 64},
+}
 
 
 @dataclass
@@ -112,8 +116,12 @@ class DemoConfig(ExecutorOptions):
         help="how rounds >= 2 distil the guided rollouts into the policy: awr (critic weights) or filtered "
         "(successful guided rollouts)",
     )
-    episodes: int | None = option(None, help="rollouts for the critic (quick 100, full 300)")
-    eval_episodes: int | None = option(None, help="evaluation episodes per method (quick 40, full 150)")
+    episodes: int | None = option(
+        None, help="rollouts for the critic (quick: scripted 200, diffusion 100, pixels 60; full 300)"
+    )
+    eval_episodes: int | None = option(
+        None, help="evaluation episodes per method (quick: scripted 150, diffusion 40, pixels 30; full 150)"
+    )
     bc_episodes: int | None = option(None, help="scripted rollouts for diffusion BC (quick 40, full 150)")
     bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, full 4000)")
     finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick 500, full 2000)")
@@ -122,6 +130,11 @@ class DemoConfig(ExecutorOptions):
     critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")
     critic_depth: int | None = option(None, help="critic MLP depth (quick and full 3)")
     batch_size: int = option(256, help="critic batch size")
+    expectile: float = option(
+        0.9,
+        help="IQL expectile tau of the DEAS and H=1 critics' V (0.9, chosen on dev seeds; the paper uses 0.7 "
+        "for VLAs, 0.9-0.95 on OGBench)",
+    )
     horizon: int = option(16, help="action chunk length H of the DEAS and QC critics")
     n: int = option(10, help="candidates per decision")
     qc_samples: int = option(8, help="policy chunks per next state for the QC critic's target")
@@ -184,8 +197,9 @@ class DemoConfig(ExecutorOptions):
                     f"--methods {','.join(bad)}: not in the pixel setting (its critics are trained on the base "
                     "policy's own features); valid: base, deas-base, deas, deas-softmax, iql-h1"
                 )
-        preset = dict(QUICK if self.quick else FULL)
-        preset |= (QUICK_PIXELS if self.quick else FULL_PIXELS) if pixels else {}
+        preset = (QUICK if self.quick else FULL) | (QUICK_BY_SETTING if self.quick else FULL_BY_SETTING)[
+            setting
+        ]
         out = dataclasses.replace(
             self, methods=names, **{k: v for k, v in preset.items() if getattr(self, k) is None}
         )
@@ -205,6 +219,8 @@ class DemoConfig(ExecutorOptions):
         ):
             if getattr(out, name) < 1:
                 raise DeasError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(out, name)}")
+        if not 0 < out.expectile < 1:
+            raise DeasError(f"--expectile must be in (0, 1), got {out.expectile}")
         if not 0 < out.finetune_lr <= 1:
             raise DeasError(f"--finetune-lr must be in (0, 1], got {out.finetune_lr}")
         if pixels and out.camera_size < 32:
@@ -274,6 +290,7 @@ class DemoConfig(ExecutorOptions):
             "critic_steps": self.critic_steps,
             "critic_width": self.critic_width,
             "critic_depth": self.critic_depth,
+            "expectile": self.expectile,
             "batch_size": self.batch_size,
         }
         h16 = critic | {"horizon": self.horizon}

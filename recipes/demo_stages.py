@@ -37,6 +37,7 @@ def critic_train_config(
         horizon=horizon,
         steps=cfg.critic_steps,
         batch_size=cfg.batch_size,
+        expectile=cfg.expectile,
         q_hidden=widths,
         v_hidden=widths,
         seed=cfg.seed,

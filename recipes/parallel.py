@@ -401,17 +401,39 @@ def episode_source(
     threads: int = 1,
     block: int = 2,
 ) -> Callable[[Sequence[int]], Iterator[Any]] | None:
-    """For ``collect(..., episode_source=...)``: ``None`` with the local executor; with Ray, a
-    function ``seeds -> iterator of Episode`` in seed order. ``make_env()`` (e.g.
+    """For ``collect(..., episode_source=...)``: a function ``seeds -> iterator of Episode`` in seed
+    order, run by ``workers`` local processes or, with ``--executor ray``, Ray actors; ``None``
+    (collect in this process) for one local worker. ``make_env()`` (e.g.
     ``functools.partial(RobosuiteEnv, env.config)``) and ``policy`` (an ``EpisodePolicy``,
-    pickled) are sent to each of ``workers`` Ray actors, which run blocks of ``block`` seeds;
-    the driver receives whole episodes and writes them itself."""
-    if options.executor != "ray":
+    pickled) are sent to each worker, which runs blocks of ``block`` seeds; the driver receives
+    whole episodes and writes them itself, so an interrupted collection resumes as a local one."""
+    if options.executor != "ray" and workers <= 1:
         return None
 
-    def source(seeds: Sequence[int]) -> Iterator[Any]:
+    def blocks_of(seeds: Sequence[int]) -> list[tuple[int, ...]]:
         seeds = [int(s) for s in seeds]
-        blocks = [tuple(seeds[i : i + block]) for i in range(0, len(seeds), block)]
+        return [tuple(seeds[i : i + block]) for i in range(0, len(seeds), block)]
+
+    def local(seeds: Sequence[int]) -> Iterator[Any]:
+        from concurrent.futures import ProcessPoolExecutor
+        from multiprocessing import get_context
+
+        with ProcessPoolExecutor(
+            workers,
+            mp_context=get_context("spawn"),
+            initializer=_init,
+            initargs=(_collector, (make_env, policy), threads),
+        ) as pool:
+            futures = [pool.submit(_run_episodes, b) for b in blocks_of(seeds)]
+            try:
+                for future in futures:  # in seed order
+                    yield from future.result()
+            finally:
+                for future in futures:
+                    future.cancel()
+
+    def on_ray(seeds: Sequence[int]) -> Iterator[Any]:
+        blocks = blocks_of(seeds)
         held: dict[int, list[Any]] = {}
         nxt = 0
         run = ray_imap(
@@ -433,7 +455,7 @@ def episode_source(
         finally:
             run.close()
 
-    return source
+    return on_ray if options.executor == "ray" else local
 
 
 def measure_ray_overhead(options: ExecutorOptions, calls: int = 200) -> dict[str, float]:

@@ -1142,7 +1142,9 @@ def collect_robocasa(cfg: CollectConfig) -> int:
     )
     print(f"collection scenes: {protocol_text(version, False)}")
     runner = SpecRunner(cfg.policy, cfg.modality, cfg.execute_steps, adapter=adapter)
-    source = episode_source(cfg, functools.partial(RoboCasaEnv, env.config), runner, workers=cfg.workers)
+    # --executor local collects in this process (one copy of the policy); Ray workers load their own
+    workers = cfg.workers if cfg.executor == "ray" else 1
+    source = episode_source(cfg, functools.partial(RoboCasaEnv, env.config), runner, workers=workers)
     try:
         res = collect(
             env,

@@ -229,6 +229,7 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
         (["--methods", "finetuned"], "error: --methods finetuned: evaluated by --rounds only"),
         (["--policy", "diffusion", "--finetune-steps", "0"], "error: --finetune-steps must be >= 1, got 0"),
         (["--qc-samples", "0"], "error: --qc-samples must be >= 1, got 0"),
+        (["--expectile", "1"], "error: --expectile must be in (0, 1), got 1.0"),
     ],
 )
 def test_demo_refuses_bad_options_with_one_error_line(

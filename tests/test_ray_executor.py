@@ -144,7 +144,7 @@ def test_collection_on_ray_writes_from_the_driver_and_resumes(cluster, tmp_path)
     local = collect(env, runner, tmp_path / "local", 4, **kw)
 
     source = episode_source(RAY, partial(RobosuiteEnv, env.config), runner, workers=2)
-    assert episode_source(ExecutorOptions(), partial(RobosuiteEnv, env.config), runner) is None
+    assert episode_source(ExecutorOptions(), partial(RobosuiteEnv, env.config), runner, workers=1) is None
 
     def interrupted(seeds):  # Ctrl-C in the driver after 3 episodes came back
         for k, ep in enumerate(source(seeds)):

@@ -136,7 +136,10 @@ def test_scripted_candidates_differ(lift: RobosuiteEnv) -> None:
 
 
 def test_collect_writes_lerobot_v3_and_resumes(tmp_path: Path, lift: RobosuiteEnv) -> None:
+    from functools import partial
+
     from deas_vla.data.load import load_rollouts
+    from deas_vla.recipes.parallel import ExecutorOptions, episode_source
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
 
     root = tmp_path / "rollouts"
@@ -176,6 +179,13 @@ def test_collect_writes_lerobot_v3_and_resumes(tmp_path: Path, lift: RobosuiteEn
     np.testing.assert_allclose(r.action[s : s + n], again.actions, atol=1e-6)
     with pytest.raises(DeasError, match="another collection"):
         collect(lift, runner, root, 6, policy_name="other", progress=False)
+    # two local worker processes write what one process writes, in seed order
+    pool = episode_source(ExecutorOptions(), partial(RobosuiteEnv, lift.config), runner, workers=2)
+    pooled = collect(
+        lift, runner, tmp_path / "pooled", 5, policy_name="scripted", episode_source=pool, progress=False
+    )
+    assert (pooled.successes, pooled.lengths) == (done.successes, done.lengths)
+    np.testing.assert_array_equal(load_rollouts(tmp_path / "pooled").action, load_rollouts(root).action)
 
 
 def _collect_then_die(root: str) -> None:
@@ -319,10 +329,13 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     # a rerun with other critic settings redoes the critics only (the rollouts are kept); two
     # evaluation processes give the base policy exactly the outcomes one process gave
     stamp = (run / "rollouts" / "meta" / "info.json").stat().st_mtime
-    cfg.critic_steps, cfg.workers = 5, 2
+    assert json.loads((run / "critic_h16" / "train_config.json").read_text())["expectile"] == 0.9
+    cfg.critic_steps, cfg.workers, cfg.expectile = 5, 2, 0.7
     run_demo(cfg)
     assert (run / "rollouts" / "meta" / "info.json").stat().st_mtime == stamp
-    assert json.loads((run / "critic_h16" / "train_config.json").read_text())["steps"] == 5
+    for name in ("critic_h16", "critic_h1"):
+        train_config = json.loads((run / name / "train_config.json").read_text())
+        assert (train_config["steps"], train_config["expectile"]) == (5, 0.7)
     again = json.loads((run / "results.json").read_text())
     assert again["per_episode"]["base"] == rec["per_episode"]["base"]
 
