@@ -22,8 +22,12 @@ on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`d
 Every stage writes into ``<output>/<task>-<policy>[-pixels][-quick]/`` and is skipped (or resumed)
 when a rerun finds it done (:mod:`deas_vla.recipes.stages`), so an interrupted demo picks up where
 it stopped. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
-(:func:`deas_vla.recipes.robosuite_env.seeds`). Evaluation runs in worker processes
-(:mod:`deas_vla.recipes.parallel`).
+(:func:`deas_vla.recipes.robosuite_env.seeds`). Collection and evaluation run in ``--workers``
+processes or Ray actors (:mod:`deas_vla.recipes.parallel`).
+
+This module is the order of the stages and the report; the settings and presets are
+:mod:`deas_vla.recipes.demo_config`, the training stages :mod:`deas_vla.recipes.demo_stages`, and
+what each evaluation process builds :mod:`deas_vla.recipes.workbench`.
 """
 
 from __future__ import annotations
@@ -183,7 +187,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         "(disjoint from collection, BC and dev seeds; the same seeds for every method)",
         "wall time": ", ".join(f"{k} {v}" for k, v in timings.items()),
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads {cfg.threads}, "
-        f"{cfg.workers} evaluation processes",
+        f"{cfg.workers} collection and evaluation processes",
     }
     if bc_info:
         meta["diffusion base policy"] = (

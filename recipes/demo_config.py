@@ -146,7 +146,7 @@ class DemoConfig(ExecutorOptions):
     )
     bc_batch_size: int | None = option(None, help="diffusion BC batch size (64; quick pixels 32)")
     threads: int = option(1, help="torch CPU threads per process")
-    workers: int = option(2, help="evaluation processes")
+    workers: int = option(2, help="collection and evaluation processes (or Ray actors with --executor ray)")
     seed: int = option(0, help="training seed")
     eval_split: str = option(
         "eval",
