@@ -9,6 +9,7 @@ import dataclasses
 import json
 import os
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -119,20 +120,25 @@ def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str,
     """The diffusion base policy: scripted BC rollouts -> their successful episodes (the BC demos)
     -> ``finetune`` from a fresh config (mode bc)."""
     from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy, write_policy_config
+    from deas_vla.recipes.parallel import episode_source
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect, successful_episodes
     from deas_vla.recipes.scripted import ScriptedPolicy
 
     run = cfg.run_dir
     t0 = time.perf_counter()
+    runner = ChunkPolicyRunner(ScriptedPolicy(cfg.task, seed=cfg.seed))
     res = collect(
         env,
-        ChunkPolicyRunner(ScriptedPolicy(cfg.task, seed=cfg.seed)),
+        runner,
         run / "bc_rollouts",
         cfg.bc_episodes,
         split="bc",
         policy_name="scripted",
         progress=cfg.progress,
         desc="collect BC rollouts (scripted)",
+        episode_source=episode_source(
+            cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
+        ),
     )
     reused = res.resumed_from >= cfg.bc_episodes
     _, kept = successful_episodes(run / "bc_rollouts", run / "bc_demos")
