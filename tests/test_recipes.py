@@ -16,7 +16,8 @@ pytest.importorskip("lerobot")
 pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes import robocasa as rc  # noqa: E402
+from deas_vla.recipes import robocasa_policies as rc_policies  # noqa: E402
+from deas_vla.recipes import robocasa_views as rc_views  # noqa: E402
 from deas_vla.recipes.report import format_table, write_report  # noqa: E402
 from deas_vla.recipes.robosuite_env import (  # noqa: E402
     ENV_STATE_KEY,
@@ -100,7 +101,7 @@ def test_camera_images_are_upright_and_mapped_for_groot() -> None:
     assert env.features()["observation.images.agentview"]["dtype"] == "video"
     # the RoboCasa mapping reads the same kind of raw dict (camera names are RoboCasa's there)
     views = {"agentview": "left_view"}
-    lr = rc.to_lerobot(
+    lr = rc_views.to_lerobot(
         env.raw, "t", cameras=("agentview",), parts=(("gripper_qpos", "robot0_gripper_qpos", 2),), views=views
     )
     assert lr["observation.images.left_view"].shape == (16, 16, 3)
@@ -398,11 +399,11 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     ep = run_episode(RobosuiteEnv(EnvConfig(task="Lift", max_steps=20)), runner, seed=7, record=False)
     assert len(ep) == 20 and len(runner.decisions) == 2 and runner.decisions[0]["diversity"] > 0
     # the RoboCasa recipe loads the same checkpoint as lerobot:<folder>
-    loaded = rc.load_policy(f"lerobot:{path}")
+    loaded = rc_policies.load_policy(f"lerobot:{path}")
     assert type(loaded.policy).__name__ == "DiffusionPolicy" and not loaded.groot_actions
-    assert rc.AdapterChunkPolicy(loaded)(obs, 2).shape == (2, 16, 7)
+    assert rc_policies.AdapterChunkPolicy(loaded)(obs, 2).shape == (2, 16, 7)
     with pytest.raises(DeasError, match="not found"):
-        rc.load_policy(f"lerobot:{tmp_path / 'nothing'}")
+        rc_policies.load_policy(f"lerobot:{tmp_path / 'nothing'}")
     with pytest.raises(DeasError, match="no successful episode"):
         empty = collect(
             RobosuiteEnv(EnvConfig(task="Lift", max_steps=8)),

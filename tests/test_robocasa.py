@@ -18,18 +18,22 @@ from deas_vla import Critic  # noqa: E402
 from deas_vla.critic import CriticConfig  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes import robocasa as rc  # noqa: E402
+from deas_vla.recipes import robocasa_env as rc_env  # noqa: E402
+from deas_vla.recipes import robocasa_policies as rc_policies  # noqa: E402
+from deas_vla.recipes import robocasa_protocol as rc_protocol  # noqa: E402
+from deas_vla.recipes import robocasa_views as rc_views  # noqa: E402
 from deas_vla.recipes.robosuite_env import STATE_KEY, as_policy_batch, run_episode  # noqa: E402
 from tests.fixtures import robocasa_double as dbl  # noqa: E402
 
 V02, V10 = dbl.VERSIONS
-GRIPPER, MODE = rc.BINARY_DIMS["gripper_close"], rc.BINARY_DIMS["control_mode"]
+GRIPPER, MODE = rc_views.BINARY_DIMS["gripper_close"], rc_views.BINARY_DIMS["control_mode"]
 
 
 @pytest.fixture(autouse=True)
 def _fresh_cache():
-    rc._CACHE.clear()  # policies and critics are loaded once per process
+    rc_policies._CACHE.clear()  # policies and critics are loaded once per process
     yield
-    rc._CACHE.clear()
+    rc_policies._CACHE.clear()
 
 
 @pytest.fixture(params=dbl.VERSIONS)
@@ -37,9 +41,9 @@ def robocasa(request, monkeypatch, tmp_path):
     return dbl.install(monkeypatch, tmp_path, request.param)
 
 
-def _env(task="PnPCounterToMicrowave", **kw) -> rc.RoboCasaEnv:
+def _env(task="PnPCounterToMicrowave", **kw) -> rc_env.RoboCasaEnv:
     kw.setdefault("camera_size", 16)
-    return rc.RoboCasaEnv(rc.RoboCasaConfig(task=task, **kw))
+    return rc_env.RoboCasaEnv(rc_env.RoboCasaConfig(task=task, **kw))
 
 
 def _lift(hold: bool):
@@ -69,37 +73,44 @@ def _tiny_critic(tmp_path: Path, name: str, horizon: int = 16) -> str:
 
 # ---- names, splits, plans ---------------------------------------------------------------------------
 def test_names_splits_scene_protocol_and_plan() -> None:
-    assert rc.env_name("PnPCounterToMicrowave", "1.0.1") == "PickPlaceCounterToMicrowave"
-    assert rc.env_name("PickPlaceCounterToMicrowave", "0.2.0") == "PnPCounterToMicrowave"
-    assert rc.env_name("CoffeeSetupMug", "1.0") == "CoffeeSetupMug"
-    assert rc.horizon("PnPCounterToMicrowave", "0.2.0") == 600
-    assert rc.horizon("PnPCounterToMicrowave", "1.0.1") == 1050
-    assert rc.horizon("TurnOffStove", "0.2.0") == 500
+    assert rc_protocol.env_name("PnPCounterToMicrowave", "1.0.1") == "PickPlaceCounterToMicrowave"
+    assert rc_protocol.env_name("PickPlaceCounterToMicrowave", "0.2.0") == "PnPCounterToMicrowave"
+    assert rc_protocol.env_name("CoffeeSetupMug", "1.0") == "CoffeeSetupMug"
+    assert rc_protocol.horizon("PnPCounterToMicrowave", "0.2.0") == 600
+    assert rc_protocol.horizon("PnPCounterToMicrowave", "1.0.1") == 1050
+    assert rc_protocol.horizon("TurnOffStove", "0.2.0") == 500
     with pytest.raises(DeasError, match="several 0.2 counterparts"):
-        rc.env_name("OpenCabinet", "0.2.0")
+        rc_protocol.env_name("OpenCabinet", "0.2.0")
     with pytest.raises(DeasError, match="valid tasks: PnPCounterToCab, PickPlaceCounterToCabinet"):
-        rc.find_task("PnPCounterToMicrowav")
-    assert set(rc.PAPER_TASKS) <= {t.v02 for t in rc.TASKS} and len(rc.TASKS) == 24
-    assert (rc.object_split("0.2.0", False), rc.object_split("0.2.0", True)) == ("A", "B")
-    assert (rc.object_split("1.0.1", False), rc.object_split("1.0.1", True)) == ("pretrain", "target")
+        rc_protocol.find_task("PnPCounterToMicrowav")
+    assert set(rc_protocol.PAPER_TASKS) <= {t.v02 for t in rc_protocol.TASKS} and len(rc_protocol.TASKS) == 24
+    assert (rc_protocol.object_split("0.2.0", False), rc_protocol.object_split("0.2.0", True)) == ("A", "B")
+    assert (rc_protocol.object_split("1.0.1", False), rc_protocol.object_split("1.0.1", True)) == (
+        "pretrain",
+        "target",
+    )
     # scenes: 0.2 evaluates in 5 scenes and collects on the other styles; 1.0 pretrain / target
-    eval02 = rc.scene_protocol("0.2.0", True)
-    assert [s for s, _ in eval02] == list(rc.EVAL_SCENES)
+    eval02 = rc_protocol.scene_protocol("0.2.0", True)
+    assert [s for s, _ in eval02] == list(rc_protocol.EVAL_SCENES)
     assert all(kw == {"obj_instance_split": "B", "layout_and_style_ids": [s]} for s, kw in eval02)
-    ((_, col02),) = rc.scene_protocol("0.2.0", False)
-    assert col02["obj_instance_split"] == "A" and not set(col02["style_ids"]) & {s for _, s in rc.EVAL_SCENES}
+    ((_, col02),) = rc_protocol.scene_protocol("0.2.0", False)
+    assert col02["obj_instance_split"] == "A" and not set(col02["style_ids"]) & {
+        s for _, s in rc_protocol.EVAL_SCENES
+    }
     assert set(col02["style_ids"]) | {1, 2, 4, 9, 10} == set(range(12))
-    assert rc.scene_protocol("1.0.1", True) == [(None, {"split": "target"})]
-    assert rc.scene_protocol("1.0.1", False) == [(None, {"split": "pretrain"})]
-    plan = rc.eval_plan()
+    assert rc_protocol.scene_protocol("1.0.1", True) == [(None, {"split": "target"})]
+    assert rc_protocol.scene_protocol("1.0.1", False) == [(None, {"split": "pretrain"})]
+    plan = rc_protocol.eval_plan()
     assert len(plan) == 150 and len({t.seed for t in plan}) == 150
     for g in range(3):
-        assert [sum(1 for t in plan if t.group == g and t.scene == s) for s in rc.EVAL_SCENES] == [10] * 5
-    assert not {t.seed for t in plan} & set(rc.collection_plan(300))
-    plan10 = rc.eval_plan(50, 3, scenes=[None])
+        assert [sum(1 for t in plan if t.group == g and t.scene == s) for s in rc_protocol.EVAL_SCENES] == [
+            10
+        ] * 5
+    assert not {t.seed for t in plan} & set(rc_protocol.collection_plan(300))
+    plan10 = rc_protocol.eval_plan(50, 3, scenes=[None])
     assert len(plan10) == 150 and {t.scene for t in plan10} == {None}
     # the paper's camera size, and the CLI's default
-    assert rc.RoboCasaConfig(task="TurnOffStove").camera_size == 256
+    assert rc_env.RoboCasaConfig(task="TurnOffStove").camera_size == 256
     assert rc.EvaluateConfig(task="t", policy="p", output="o", critic="c").camera_size == 256
 
 
@@ -141,7 +152,9 @@ def test_double_is_strict_about_each_versions_arguments(monkeypatch, tmp_path) -
 def test_env_collects_and_evaluates_on_disjoint_scenes_and_maps_observations(robocasa) -> None:
     version = robocasa.__version__
     collect = _env()
-    assert collect.version == version and collect.name == rc.env_name("PnPCounterToMicrowave", version)
+    assert collect.version == version and collect.name == rc_protocol.env_name(
+        "PnPCounterToMicrowave", version
+    )
     seen = set()
     for seed in range(40):
         obs = collect.reset(seed)
@@ -157,7 +170,7 @@ def test_env_collects_and_evaluates_on_disjoint_scenes_and_maps_observations(rob
     assert img.shape == (16, 16, 3) and (img[:2, :2] == 255).all() and img[-1, -1, 0] != 255  # upright
     assert obs["task"] == collect.env.get_ep_meta()["lang"] and "pick the" in obs["task"]
     ev_scenes = set()
-    for scene, _ in rc.scene_protocol(version, True):
+    for scene, _ in rc_protocol.scene_protocol(version, True):
         ev = _env(unseen_objects=True, scene=scene)
         for seed in (2_000_000, 2_000_001, 2_000_002):
             ev.reset(seed)
@@ -165,8 +178,8 @@ def test_env_collects_and_evaluates_on_disjoint_scenes_and_maps_observations(rob
             assert ev.env.object not in collect.env.objects  # unseen objects
         ev.close()
     if version.startswith("0."):
-        assert ev_scenes <= set(rc.EVAL_SCENES)
-        assert not {s for _, s in seen} & {s for _, s in rc.EVAL_SCENES}  # styles held out
+        assert ev_scenes <= set(rc_protocol.EVAL_SCENES)
+        assert not {s for _, s in seen} & {s for _, s in rc_protocol.EVAL_SCENES}  # styles held out
         with pytest.raises(DeasError, match="name one of the evaluation scenes"):
             _env(unseen_objects=True)
     else:
@@ -195,7 +208,7 @@ def test_success_check_step_vs_chunk(monkeypatch, tmp_path) -> None:
     ep = run_episode(chunk, lambda o: hold(o, 1)[0], seed=1)
     assert len(ep) == 40 and np.flatnonzero(ep.success).tolist() == [15, 31, 39]  # steps 16, 32, horizon
     with pytest.raises(DeasError, match="success-check"):
-        rc.RoboCasaConfig(task="TurnOffStove", success_check="episode")
+        rc_env.RoboCasaConfig(task="TurnOffStove", success_check="episode")
 
 
 # ---- policies: one representation, both directions -------------------------------------------------
@@ -205,10 +218,10 @@ def test_groot_policy_candidates_are_env_actions_in_the_recipes_part_order(
 ) -> None:
     dbl.install(monkeypatch, tmp_path, V10)
     policy = dbl.ExternalRobotInferenceClient(dbl.Gr00tPolicy()) if client else dbl.Gr00tPolicy()
-    loaded = rc.LoadedPolicy(policy, kind="gr00t")
-    adapter = rc.robocasa_adapter(loaded)
-    assert isinstance(adapter, rc.RoboCasaPolicyAdapter)
-    assert [k.split(".", 1)[1] for k in adapter.inner.action_keys] == [n for n, _ in rc.ACTION_PARTS]
+    loaded = rc_policies.LoadedPolicy(policy, kind="gr00t")
+    adapter = rc_policies.robocasa_adapter(loaded)
+    assert isinstance(adapter, rc_views.RoboCasaPolicyAdapter)
+    assert [k.split(".", 1)[1] for k in adapter.inner.action_keys] == [n for n, _ in rc_views.ACTION_PARTS]
     env = _env(view=adapter.view)
     obs = env.reset(0)
     assert obs["policy.video.left_view"].shape == (1, 16, 16, 3) and "policy.state.gripper_qpos" in obs
@@ -222,17 +235,17 @@ def test_groot_policy_candidates_are_env_actions_in_the_recipes_part_order(
     assert cands[0, 0, GRIPPER] == -1 and cands[0, 1, GRIPPER] == 1  # open, then close
     assert (cands[:, 2:10, 2] == 1).all()  # lift: eef z at dim 2
     # driven through the recipe, it lifts (wrong order or sign would move the base / half-open the gripper)
-    chunk_policy = rc.AdapterChunkPolicy(adapter)
+    chunk_policy = rc_policies.AdapterChunkPolicy(adapter)
     ep = run_episode(env, lambda o: chunk_policy(o, 1)[0], seed=0)
     assert ep.succeeded and np.isin(ep.actions[:, [GRIPPER, MODE]], [-1, 1]).all()
     assert (env.env.base == 0).all()
 
     class Sorted:  # a GR00T adapter whose parts are concatenated alphabetically (dataset order)
         name, chunk_size, default_execute_steps = "sorted", 16, None
-        action_keys = sorted(f"action.{n}" for n, _ in rc.ACTION_PARTS)
+        action_keys = sorted(f"action.{n}" for n, _ in rc_views.ACTION_PARTS)
 
     with pytest.raises(DeasError, match="concatenates action parts as"):
-        rc.RoboCasaPolicyAdapter(Sorted(), adapter.view)
+        rc_views.RoboCasaPolicyAdapter(Sorted(), adapter.view)
     dataset_order = [
         ["base_motion", 4],
         ["control_mode", 1],
@@ -243,13 +256,15 @@ def test_groot_policy_candidates_are_env_actions_in_the_recipes_part_order(
     with pytest.raises(DeasError, match="trained on actions in the order"):
         adapter.bind_critic(CriticConfig(0, 16, 12, metadata={"action_parts": dataset_order}))
     with pytest.raises(DeasError, match="--modality is for lerobot"):
-        rc.robocasa_adapter(loaded, modality="x.json")
+        rc_policies.robocasa_adapter(loaded, modality="x.json")
 
 
 def test_groot_view_follows_the_policys_modality_config(monkeypatch, tmp_path) -> None:
     """RoboCasa 1.0's GR00T naming (camera names, annotation.human.task_description)."""
     dbl.install(monkeypatch, tmp_path, V10)
-    adapter = rc.robocasa_adapter(rc.LoadedPolicy(dbl.Gr00tPolicy(views="cameras"), kind="gr00t"))
+    adapter = rc_policies.robocasa_adapter(
+        rc_policies.LoadedPolicy(dbl.Gr00tPolicy(views="cameras"), kind="gr00t")
+    )
     env = _env(view=adapter.view)
     obs = env.reset(0)
     assert "policy.video.robot0_agentview_left" in obs and "policy.annotation.human.task_description" in obs
@@ -291,22 +306,22 @@ DEAS_MODALITY = {  # the public DEAS data's layout (csmile-1006/DEAS-Isaac-GR00T
 def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_path, layout) -> None:
     dbl.install(monkeypatch, tmp_path, V10)
     modality = dbl.PANDA_OMRON_MODALITY if layout == "robocasa-1.0" else DEAS_MODALITY
-    monkeypatch.setattr(rc, "_load_lerobot", lambda path: (dbl.DatasetOrderPolicy(modality), {}))
+    monkeypatch.setattr(rc_policies, "_load_lerobot", lambda path: (dbl.DatasetOrderPolicy(modality), {}))
     ckpt = tmp_path / "ckpt"
     ckpt.mkdir()
-    loaded = rc.load_policy(f"lerobot:{ckpt}")
+    loaded = rc_policies.load_policy(f"lerobot:{ckpt}")
     assert loaded.kind == "lerobot"
     with pytest.raises(DeasError, match="pass --modality <dataset>/meta/modality.json"):
-        rc.robocasa_adapter(loaded)
+        rc_policies.robocasa_adapter(loaded)
     data = tmp_path / "data"
     (data / "meta").mkdir(parents=True)
     (data / "meta" / "modality.json").write_text(json.dumps(modality))
     with pytest.raises(DeasError, match="--modality"):
-        rc.robocasa_adapter(loaded, str(tmp_path / "nowhere"))
+        rc_policies.robocasa_adapter(loaded, str(tmp_path / "nowhere"))
     # found through the checkpoint's train_config.json, or given
     (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"root": str(data)}}))
-    adapter = rc.robocasa_adapter(loaded)
-    assert rc.robocasa_adapter(loaded, str(data)).view == adapter.view
+    adapter = rc_policies.robocasa_adapter(loaded)
+    assert rc_policies.robocasa_adapter(loaded, str(data)).view == adapter.view
     env = _env(view=adapter.view)
     obs = env.reset(0)
     state = obs["policy.observation.state"]
@@ -318,17 +333,17 @@ def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_pat
     cands = adapter.sample_chunks(as_policy_batch(obs), 3)[0]
     assert cands.shape == (3, 16, 12) and np.isin(cands[..., [GRIPPER, MODE]].numpy(), [-1, 1]).all()
     assert (cands[..., 7:11] == 0.5).all() and (cands[:, 2:10, 2] == 1).all()  # base_motion and eef z moved
-    chunk_policy = rc.AdapterChunkPolicy(adapter)
+    chunk_policy = rc_policies.AdapterChunkPolicy(adapter)
     ep = run_episode(env, lambda o: chunk_policy(o, 1)[0], seed=0)
     assert ep.succeeded and (env.env.base == 0).all()
     bad = json.loads(json.dumps(modality))
     bad["state"]["wheel_speed"] = {"start": 200, "end": 201}
     with pytest.raises(DeasError, match="wheel_speed|gap"):
-        rc.lerobot_view(bad, "bad.json")
+        rc_views.lerobot_view(bad, "bad.json")
     bad = json.loads(json.dumps(modality))
     del bad["action"]["control_mode"]
     with pytest.raises(DeasError, match="action parts"):
-        rc.lerobot_view(bad, "bad.json")
+        rc_views.lerobot_view(bad, "bad.json")
 
 
 def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path) -> None:
@@ -337,7 +352,7 @@ def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path)
     from deas_vla.recipes.evaluate import MethodInputs, PolicyHandle, build_runners, select_methods
 
     dbl.install(monkeypatch, tmp_path, V10)
-    adapter = rc.robocasa_adapter(rc.LoadedPolicy(dbl.Gr00tPolicy(), kind="gr00t"))
+    adapter = rc_policies.robocasa_adapter(rc_policies.LoadedPolicy(dbl.Gr00tPolicy(), kind="gr00t"))
     critics = {
         "deas": Critic.from_pretrained(_tiny_critic(tmp_path, "deas")),
         "h1": Critic.from_pretrained(_tiny_critic(tmp_path, "h1", horizon=1)),
@@ -351,7 +366,7 @@ def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path)
             return _real(emb, state, cands)
 
         monkeypatch.setattr(critic, "score", spy)
-    handle = PolicyHandle(chunk=rc.AdapterChunkPolicy(adapter), sampler_policy=adapter)
+    handle = PolicyHandle(chunk=rc_policies.AdapterChunkPolicy(adapter), sampler_policy=adapter)
     methods = select_methods(["deas-greedy", "deas-softmax", "iql-h1"])
     runners = build_runners(methods, MethodInputs(policies={"base": handle}, critics=critics, n=3))
     env = _env(unseen_objects=True, max_steps=20, view=adapter.view)
@@ -385,7 +400,7 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
     assert main(["robocasa", "check", "--task", "PnPCounterToMicrowave"]) == 0
     said = capsys.readouterr().out
     assert (
-        f"robocasa {version}: task PnPCounterToMicrowave -> env {rc.env_name('PnPCounterToMicrowave', version)}"
+        f"robocasa {version}: task PnPCounterToMicrowave -> env {rc_protocol.env_name('PnPCounterToMicrowave', version)}"
         in said
     )
     assert ("split 'pretrain'" if version == V10 else "styles [0, 3, 5, 6, 7, 8, 11]") in said
@@ -414,8 +429,8 @@ def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys,
     info = json.loads((out / "meta" / "info.json").read_text())
     assert not any(k.startswith(("video.", "state.", "policy.")) for k in info["features"])
     modality = json.loads((out / "meta" / "modality.json").read_text())
-    assert list(modality["action"]) == [n for n, _ in rc.ACTION_PARTS]
-    assert rc.lerobot_view(modality, "rollouts").thresholds == ((GRIPPER, 0.0), (MODE, 0.0))
+    assert list(modality["action"]) == [n for n, _ in rc_views.ACTION_PARTS]
+    assert rc_views.lerobot_view(modality, "rollouts").thresholds == ((GRIPPER, 0.0), (MODE, 0.0))
     # train-critic on the collected rollouts (episodes end at success after 10 steps: H = 8)
     critic, h1 = str(tmp_path / "critic"), _tiny_critic(tmp_path, "h1", horizon=1)
     train = ["train-critic", "--dataset", str(out), "--output", critic, "--horizon", "8", "--steps", "3"]
@@ -545,17 +560,17 @@ def test_env_loop_and_rollouts_on_a_panda_omron_robosuite_env(tmp_path: Path) ->
         camera_widths=32,
         hard_reset=False,
     )
-    view = rc.PolicyView(
+    view = rc_views.PolicyView(
         kind="gr00t",
-        states=rc.STATE_PARTS,
+        states=rc_views.STATE_PARTS,
         videos=(("agentview", "video.agentview"), ("robot0_eye_in_hand", "video.wrist_view")),
-        language_key=rc.GROOT_LANGUAGE,
+        language_key=rc_views.GROOT_LANGUAGE,
         thresholds=((GRIPPER, 0.5), (MODE, 0.5)),
     )
-    cfg = rc.RoboCasaConfig(
+    cfg = rc_env.RoboCasaConfig(
         task="PnPCounterToMicrowave", cameras=cams, camera_size=32, max_steps=4, view=view
     )
-    env = rc.RoboCasaEnv(cfg, env=suite_env, version="1.0.1")
+    env = rc_env.RoboCasaEnv(cfg, env=suite_env, version="1.0.1")
     assert env.name == "PickPlaceCounterToMicrowave" and env.time_limit == 4
     obs = env.reset(3)
     raw = env.raw
@@ -572,8 +587,8 @@ def test_env_loop_and_rollouts_on_a_panda_omron_robosuite_env(tmp_path: Path) ->
     def wiggle(o, n):
         return np.tile(np.r_[0.2 * np.ones(6), 1.0, np.zeros(5)].astype(np.float32), (n, 16, 1))
 
-    small = rc.RoboCasaEnv(
-        rc.RoboCasaConfig(task="TurnOffStove", cameras=cams, camera_size=16), env=suite_env
+    small = rc_env.RoboCasaEnv(
+        rc_env.RoboCasaConfig(task="TurnOffStove", cameras=cams, camera_size=16), env=suite_env
     )
     with pytest.raises(DeasError, match="at least 32"):
         collect(small, ChunkPolicyRunner(wiggle), tmp_path / "small", 1, episode_seeds=[0], progress=False)
@@ -598,7 +613,7 @@ def test_env_loop_and_rollouts_on_a_panda_omron_robosuite_env(tmp_path: Path) ->
 def test_without_robocasa_exits_with_instructions(capsys: pytest.CaptureFixture) -> None:
     from deas_vla.cli import main
 
-    if rc.robocasa_status()[0] is not None:
+    if rc_env.robocasa_status()[0] is not None:
         pytest.skip("RoboCasa is installed here")
     assert main(["robocasa", "check", "--task", "TurnOffStove"]) == 2
     err = capsys.readouterr().err
