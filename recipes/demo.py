@@ -51,7 +51,13 @@ from deas_vla.recipes.demo_stages import (
 )
 from deas_vla.recipes.evaluate import ACTOR
 from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
-from deas_vla.recipes.workbench import base_policy, bench_spec, build_workbench, policy_handle, policy_sources
+from deas_vla.recipes.workbench import (
+    SourceRunner,
+    bench_spec,
+    build_workbench,
+    policy_handle,
+    policy_sources,
+)
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
@@ -62,7 +68,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     from deas_vla.recipes.parallel import episode_source, evaluate_all
     from deas_vla.recipes.report import format_table, write_report
-    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect
+    from deas_vla.recipes.rollouts import collect
     from deas_vla.recipes.stages import StageTimer, prepare_stages
 
     command = demo_command(cfg)
@@ -80,11 +86,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     bc_info: dict[str, Any] = {}
     if cfg.policy == "diffusion":
         collect_base(cfg, env, timer, bc_info)
-    policy = base_policy(cfg).chunk
 
     t0 = time.perf_counter()
     data = run / "rollouts"
-    runner = ChunkPolicyRunner(policy)
+    runner = SourceRunner(policy_sources(cfg)["base"], cfg.task, cfg.seed)
     col = collect(
         env,
         runner,
@@ -121,9 +126,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     if "qc" in cfg.critics_needed():
         t0 = time.perf_counter()
         reused = critic_done(run / CRITIC_STAGES["qc"])
-        actor = (
-            policy_handle(policy_sources(cfg)[ACTOR], cfg.task, cfg.seed).chunk if cfg.fine_tunes else policy
-        )
+        actor = policy_handle(
+            policy_sources(cfg)[ACTOR if cfg.fine_tunes else "base"], cfg.task, cfg.seed
+        ).chunk
         train_stage_critic(cfg, data, "qc", actor)
         timer.done(stage_names["qc"], t0, reused)
 

@@ -142,7 +142,7 @@ class RobocasaEnvOptions(ExecutorOptions):
     max_steps: int | None = option(None, help="episode time limit (default: the task's horizon)")
     execute_steps: int | None = option(None, help="actions executed per chunk (default: all / H)")
     workers: int = option(
-        1, help="episode workers: processes (--executor local; collect runs in this one) or Ray actors"
+        1, help="episode workers: processes (--executor local; 1: in this one) or Ray actors"
     )
     progress: bool = option(True, help="progress bars")
 
@@ -221,9 +221,8 @@ def collect_robocasa(cfg: CollectConfig) -> int:
     )
     print(f"collection scenes: {protocol_text(version, False)}")
     runner = SpecRunner(cfg.policy, cfg.modality, cfg.execute_steps, adapter=adapter)
-    # --executor local collects in this process (one copy of the policy); Ray workers load their own
-    workers = cfg.workers if cfg.executor == "ray" else 1
-    source = episode_source(cfg, functools.partial(RoboCasaEnv, env.config), runner, workers=workers)
+    # the runner pickles as its spec: each worker process or Ray actor loads its own copy of the policy
+    source = episode_source(cfg, functools.partial(RoboCasaEnv, env.config), runner, workers=cfg.workers)
     try:
         res = collect(
             env,

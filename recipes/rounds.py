@@ -80,45 +80,6 @@ def _build(spec: Any) -> Any:
     return build_workbench(spec)
 
 
-class GuidedRunner:
-    """The collection policy of a round: the policy folder ``policy_dir`` guided by the critic folder
-    ``critic_dir`` (best-of-``n``, greedy), built on first use. It pickles as its folders, so each
-    Ray worker of ``--executor ray`` loads its own copy.
-    """
-
-    def __init__(self, policy_dir: str, critic_dir: str, n: int, task: str, seed: int) -> None:
-        self.args = (policy_dir, critic_dir, n, task, seed)
-        self._runner: Any = None
-
-    def __getstate__(self) -> dict[str, Any]:
-        return {"args": self.args, "_runner": None}
-
-    def _built(self) -> Any:
-        if self._runner is None:
-            from deas_vla import Critic
-            from deas_vla.recipes.runners import SamplerRunner
-            from deas_vla.recipes.workbench import policy_handle
-            from deas_vla.sampler import ValueGuidedSampler
-
-            policy_dir, critic_dir, n, task, seed = self.args
-            handle = policy_handle(policy_dir, task, seed)
-            sampler = ValueGuidedSampler(
-                handle.sampler_policy,
-                Critic.from_pretrained(critic_dir),
-                n=n,
-                selection="greedy",
-                **handle.adapter_kwargs,
-            )
-            self._runner = SamplerRunner(sampler, handle.chunk, batch=handle.batch)
-        return self._runner
-
-    def reset(self, seed: int) -> None:
-        self._built().reset(seed)
-
-    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
-        return self._built()(obs)
-
-
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
     """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
     from deas_vla.recipes.robosuite_env import seeds
@@ -147,7 +108,7 @@ def run_rounds(
     from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
     from deas_vla.recipes.rollouts import any_success, collect, merged_dataset, successful_episodes
     from deas_vla.recipes.stages import prepare_stages
-    from deas_vla.recipes.workbench import bench_spec, policy_sources
+    from deas_vla.recipes.workbench import SourceRunner, bench_spec, policy_sources
 
     run = cfg.run_dir
     base = next(r for r in round1 if r.name == "base")
@@ -178,7 +139,7 @@ def run_rounds(
         else:
             # 1. collect with round k-1's policy guided by round k-1's critic
             t0 = time.perf_counter()
-            runner = GuidedRunner(str(policy_dir), str(critic_dir), cfg.n, cfg.task, cfg.seed)
+            runner = SourceRunner(str(policy_dir), cfg.task, cfg.seed, critic=str(critic_dir), n=cfg.n)
             ep_seeds = seeds("collect", cfg.episodes * k, cfg.task)[cfg.episodes * (k - 1) :]
             col = collect(
                 env,

@@ -10,6 +10,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from deas_vla.recipes.demo_config import CRITIC_STAGES, FINETUNED, DemoConfig
 from deas_vla.recipes.evaluate import ACTOR, select_methods
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig, RobosuiteEnv
@@ -64,9 +66,48 @@ def policy_sources(cfg: DemoConfig) -> dict[str, str]:
     return out
 
 
-def base_policy(cfg: DemoConfig) -> Any:
-    """The base policy as a :class:`~deas_vla.recipes.evaluate.PolicyHandle`, from ``cfg.run_dir``."""
-    return policy_handle(policy_sources(cfg)["base"], cfg.task, cfg.seed)
+class SourceRunner:
+    """The episode runner (``reset(seed)``, ``runner(obs) -> (K, A)``) of the policy ``source``
+    (``scripted`` or a LeRobot checkpoint folder) executing its chunks, or, with ``critic`` (a
+    critic folder), its best-of-``n`` chunk by that critic (greedy). Built on first use and
+    pickled as its arguments, so each worker process or Ray actor loads its own copy (a pickled
+    torch model would travel through shared memory instead).
+    """
+
+    def __init__(self, source: str, task: str, seed: int, critic: str | None = None, n: int = 10) -> None:
+        self.source, self.task, self.seed, self.critic, self.n = source, task, seed, critic, n
+        self._runner: Any = None
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_runner": None}
+
+    def _get(self) -> Any:
+        if self._runner is None:
+            from deas_vla.recipes.rollouts import ChunkPolicyRunner
+
+            handle = policy_handle(self.source, self.task, self.seed)
+            if self.critic is None:
+                self._runner = ChunkPolicyRunner(handle.chunk)
+            else:
+                from deas_vla import Critic
+                from deas_vla.recipes.runners import SamplerRunner
+                from deas_vla.sampler import ValueGuidedSampler
+
+                sampler = ValueGuidedSampler(
+                    handle.sampler_policy,
+                    Critic.from_pretrained(self.critic),
+                    n=self.n,
+                    selection="greedy",
+                    **handle.adapter_kwargs,
+                )
+                self._runner = SamplerRunner(sampler, handle.chunk, batch=handle.batch)
+        return self._runner
+
+    def reset(self, seed: int) -> None:
+        self._get().reset(seed)
+
+    def __call__(self, obs: dict[str, Any]) -> np.ndarray:
+        return self._get()(obs)
 
 
 def build_workbench(spec: BenchSpec) -> Any:

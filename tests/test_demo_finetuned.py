@@ -115,10 +115,10 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     import numpy as np
 
     from deas_vla.recipes.robosuite_env import RobosuiteEnv, run_episode
-    from deas_vla.recipes.rounds import GuidedRunner
+    from deas_vla.recipes.workbench import SourceRunner
 
     env = RobosuiteEnv(cfg.resolved().env_config())
-    runner = GuidedRunner(str(run / "policy_awr"), str(r2 / "critic_h16"), n=3, task="Lift", seed=0)
+    runner = SourceRunner(str(run / "policy_awr"), "Lift", 0, critic=str(r2 / "critic_h16"), n=3)
     runner.reset(7)
     ep = run_episode(env, runner, 7, record=False)
     blob = pickle.dumps(runner)

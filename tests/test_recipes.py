@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import pickle
 from pathlib import Path
 
 import numpy as np
@@ -398,6 +399,22 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     runner.reset(7)
     ep = run_episode(RobosuiteEnv(EnvConfig(task="Lift", max_steps=20)), runner, seed=7, record=False)
     assert len(ep) == 20 and len(runner.decisions) == 2 and runner.decisions[0]["diversity"] > 0
+    # collected by two worker processes, the checkpoint travels as its folder (a pickled torch
+    # model would go through shared memory) and gives the episodes this process gives
+    from functools import partial
+
+    from deas_vla.recipes.parallel import ExecutorOptions, episode_source
+    from deas_vla.recipes.workbench import SourceRunner
+
+    short = RobosuiteEnv(EnvConfig(task="Lift", max_steps=12))
+    source = SourceRunner(str(path), "Lift", 0)
+    assert len(pickle.dumps(source)) < 2048
+    pool = episode_source(ExecutorOptions(), partial(RobosuiteEnv, short.config), source, workers=2)
+    pooled = collect(
+        short, source, tmp_path / "pooled", 3, policy_name="diffusion", episode_source=pool, progress=False
+    )
+    here = collect(short, source, tmp_path / "here", 3, policy_name="diffusion", progress=False)
+    np.testing.assert_allclose(load_rollouts(pooled.root).action, load_rollouts(here.root).action, atol=1e-5)
     # the RoboCasa recipe loads the same checkpoint as lerobot:<folder>
     loaded = rc_policies.load_policy(f"lerobot:{path}")
     assert type(loaded.policy).__name__ == "DiffusionPolicy" and not loaded.groot_actions
