@@ -52,13 +52,14 @@ def _load_results(path: Path) -> list[MethodResult] | None:
 def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[int], cache: Path) -> list:
     from deas_vla.recipes.evaluate import select_methods
     from deas_vla.recipes.parallel import evaluate_all
+    from deas_vla.recipes.workbench import build_workbench
 
     done = _load_results(cache)
     if done is not None and [r.name for r in done] == list(names) and done[0].seeds == list(eval_seeds):
         return done
     methods = select_methods(names, reference=names[0])
     results, _, _ = evaluate_all(
-        _build,
+        build_workbench,
         spec,
         methods,
         eval_seeds,
@@ -72,12 +73,6 @@ def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[in
     cache.parent.mkdir(parents=True, exist_ok=True)
     _save_results(cache, results)
     return results
-
-
-def _build(spec: Any) -> Any:
-    from deas_vla.recipes.workbench import build_workbench
-
-    return build_workbench(spec)
 
 
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
