@@ -1,7 +1,8 @@
-"""What every evaluation process builds for the demo: the env, the policies and critics by name,
-and one runner per method (:func:`build_workbench`, from a picklable :class:`BenchSpec`).
+"""What every worker process of the demo builds: for evaluation, the env, the policies and critics
+by name and one runner per method (:func:`build_workbench`, from a picklable :class:`BenchSpec`);
+for collection, the policy's episode runner (:class:`SourceRunner`, pickled as its folders).
 
-Shared by the demo's evaluation and its rounds (:mod:`deas_vla.recipes.rounds`).
+Shared by the demo and its rounds (:mod:`deas_vla.recipes.rounds`).
 """
 
 from __future__ import annotations
