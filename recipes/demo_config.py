@@ -290,10 +290,10 @@ class DemoConfig(ExecutorOptions):
             "critic_steps": self.critic_steps,
             "critic_width": self.critic_width,
             "critic_depth": self.critic_depth,
-            "expectile": self.expectile,
             "batch_size": self.batch_size,
         }
-        h16 = critic | {"horizon": self.horizon}
+        v_critic = critic | {"expectile": self.expectile}  # the QC critic has no expectile
+        h16 = v_critic | {"horizon": self.horizon}
         ft = {"finetune_steps": self.finetune_steps, "finetune_lr": self.finetune_lr}
         actor = rollouts | ft if self.fine_tunes else {}
         return {
@@ -305,7 +305,7 @@ class DemoConfig(ExecutorOptions):
             "rollouts_success": rollouts,
             "embeddings": rollouts,
             "critic_h16": h16,
-            "critic_h1": critic | {"horizon": 1},
+            "critic_h1": v_critic | {"horizon": 1},
             "scores": h16,
             "policy_bc_all": rollouts | ft,
             "policy_filtered_bc": rollouts | ft,

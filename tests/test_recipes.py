@@ -332,7 +332,11 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     # evaluation processes give the base policy exactly the outcomes one process gave
     stamp = (run / "rollouts" / "meta" / "info.json").stat().st_mtime
     assert json.loads((run / "critic_h16" / "train_config.json").read_text())["expectile"] == 0.9
-    cfg.critic_steps, cfg.workers, cfg.expectile = 5, 2, 0.7
+    cfg.expectile = 0.7  # the DEAS and H=1 critics use it, the QC critic does not
+    qc_stamp = (run / "critic_qc" / "model.safetensors").stat().st_mtime_ns
+    run_demo(cfg)
+    assert (run / "critic_qc" / "model.safetensors").stat().st_mtime_ns == qc_stamp
+    cfg.critic_steps, cfg.workers = 5, 2
     run_demo(cfg)
     assert (run / "rollouts" / "meta" / "info.json").stat().st_mtime == stamp
     for name in ("critic_h16", "critic_h1"):
