@@ -44,6 +44,7 @@ from deas_vla.recipes.demo_config import CRITIC_LABELS, CRITIC_STAGES, DemoConfi
 from deas_vla.recipes.demo_stages import (
     check_offscreen_gl,
     collect_base,
+    collect_stage,
     critic_done,
     embed_stage,
     finetune_stages,
@@ -62,13 +63,11 @@ from deas_vla.recipes.workbench import (
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     """Run every stage of the demo; returns the report paths, the table and the timings."""
-    from functools import partial
 
     import torch
 
-    from deas_vla.recipes.parallel import episode_source, evaluate_all
+    from deas_vla.recipes.parallel import evaluate_all
     from deas_vla.recipes.report import format_table, write_report
-    from deas_vla.recipes.rollouts import collect
     from deas_vla.recipes.stages import StageTimer, prepare_stages
 
     command = demo_command(cfg)
@@ -90,18 +89,15 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     data = run / "rollouts"
     runner = SourceRunner(policy_sources(cfg)["base"], cfg.task, cfg.seed)
-    col = collect(
+    col = collect_stage(
+        cfg,
         env,
         runner,
         data,
         cfg.episodes,
         split="collect",
         policy_name=cfg.policy,
-        progress=cfg.progress,
         desc=f"collect rollouts ({cfg.policy})",
-        episode_source=episode_source(
-            cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
-        ),
     )
     timer.done("collect rollouts", t0, reused=col.resumed_from >= cfg.episodes)
 

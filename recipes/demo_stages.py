@@ -116,29 +116,37 @@ def check_offscreen_gl() -> None:
         ) from exc
 
 
+def collect_stage(
+    cfg: DemoConfig, env: RobosuiteEnv, runner: Any, out: Path, episodes: int, **kw: Any
+) -> Any:
+    """``collect`` of ``episodes`` by ``runner`` into ``out`` (resumed / reused), in ``--workers``
+    processes or Ray actors, each sent ``runner`` pickled; ``kw`` goes to ``collect``."""
+    from deas_vla.recipes.parallel import episode_source
+    from deas_vla.recipes.rollouts import collect
+
+    source = episode_source(cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads)
+    return collect(env, runner, out, episodes, progress=cfg.progress, episode_source=source, **kw)
+
+
 def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str, Any]) -> None:
     """The diffusion base policy: scripted BC rollouts -> their successful episodes (the BC demos)
     -> ``finetune`` from a fresh config (mode bc)."""
     from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy, write_policy_config
-    from deas_vla.recipes.parallel import episode_source
-    from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect, successful_episodes
+    from deas_vla.recipes.rollouts import ChunkPolicyRunner, successful_episodes
     from deas_vla.recipes.scripted import ScriptedPolicy
 
     run = cfg.run_dir
     t0 = time.perf_counter()
     runner = ChunkPolicyRunner(ScriptedPolicy(cfg.task, seed=cfg.seed))
-    res = collect(
+    res = collect_stage(
+        cfg,
         env,
         runner,
         run / "bc_rollouts",
         cfg.bc_episodes,
         split="bc",
         policy_name="scripted",
-        progress=cfg.progress,
         desc="collect BC rollouts (scripted)",
-        episode_source=episode_source(
-            cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
-        ),
     )
     reused = res.resumed_from >= cfg.bc_episodes
     _, kept = successful_episodes(run / "bc_rollouts", run / "bc_demos")

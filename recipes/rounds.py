@@ -27,7 +27,6 @@ import dataclasses
 import json
 import time
 from collections.abc import Sequence
-from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -96,12 +95,11 @@ def run_rounds(
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
     from deas_vla.recipes.demo_config import CRITIC_STAGES
-    from deas_vla.recipes.demo_stages import score_stage, train_stage_critic
+    from deas_vla.recipes.demo_stages import collect_stage, score_stage, train_stage_critic
     from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy
-    from deas_vla.recipes.parallel import episode_source
     from deas_vla.recipes.report import format_table
-    from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
-    from deas_vla.recipes.rollouts import any_success, collect, merged_dataset, successful_episodes
+    from deas_vla.recipes.robosuite_env import seeds
+    from deas_vla.recipes.rollouts import any_success, merged_dataset, successful_episodes
     from deas_vla.recipes.stages import prepare_stages
     from deas_vla.recipes.workbench import SourceRunner, bench_spec, policy_sources
 
@@ -136,18 +134,15 @@ def run_rounds(
             t0 = time.perf_counter()
             runner = SourceRunner(str(policy_dir), cfg.task, cfg.seed, critic=str(critic_dir), n=cfg.n)
             ep_seeds = seeds("collect", cfg.episodes * k, cfg.task)[cfg.episodes * (k - 1) :]
-            col = collect(
+            col = collect_stage(
+                cfg,
                 env,
                 runner,
                 rdir / "rollouts",
                 cfg.episodes,
                 policy_name=f"round-{k}-guided",
-                progress=cfg.progress,
                 desc=f"round {k}: collect (guided)",
                 episode_seeds=ep_seeds,
-                episode_source=episode_source(
-                    cfg, partial(RobosuiteEnv, env.config), runner, cfg.workers, cfg.threads
-                ),
             )
             timer.done(f"round {k}: collect guided rollouts", t0, reused=col.resumed_from >= cfg.episodes)
             all_rollouts.append(rdir / "rollouts")
