@@ -607,6 +607,8 @@ def write_embedding_cache(
     todo = [shards[j] for j in mine if not valid[j]]
     total = sum(shards[j]["rows"][1] - shards[j]["rows"][0] for j in mine)
     left = sum(s["rows"][1] - s["rows"][0] for s in todo)
+    if k > 1:  # every process says what it writes, whichever of them created the cache
+        say(f"writing {len(todo)} of its {len(mine)} shards ({left} frames)")
     bar = tqdm(
         total=total,
         initial=total - left,
