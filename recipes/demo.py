@@ -229,11 +229,19 @@ def _diagnostic_notes(results: list, heldout: dict[str, dict[str, Any]]) -> list
     for name, ev in heldout.items():
         if "v_start_auroc" in ev:
             cal = ev.get("q_calibration", {})
-            notes.append(
-                f"{CRITIC_LABELS[name]} on held-out collection episodes: V(s_0) AUROC {ev['v_start_auroc']:.3f}, "
-                f"Q-vs-return Pearson {cal.get('pearson', float('nan')):.3f}, MAE {cal.get('mae', float('nan')):.2f} "
-                f"(support [{ev['support'][0]:.1f}, {ev['support'][1]:.1f}])"
+            auc, n = ev["v_start_auroc"], ev["episodes"]
+            wins = round(ev["success_rate"] * n) if n else 0
+            note = (
+                f"{CRITIC_LABELS[name]} on {n} held-out collection episodes ({wins} successful): V(s_0) AUROC "
+                f"{auc:.3f}, Q-vs-return Pearson {cal.get('pearson', float('nan')):.3f}, MAE "
+                f"{cal.get('mae', float('nan')):.2f} (support [{ev['support'][0]:.1f}, {ev['support'][1]:.1f}])"
             )
+            if auc < 0.5:  # (NaN, one outcome only, compares False)
+                note += (
+                    ". **Below chance**: V ranks these episodes' outcomes worse than a coin would, so this "
+                    "critic's picks say little; collect more rollouts (--episodes)"
+                )
+            notes.append(note)
     for r in results:
         if r.score_spread is not None:
             notes.append(

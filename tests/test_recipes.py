@@ -289,6 +289,24 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
         comparisons([results[0], MethodResult("x", [1], [True], [3])])
 
 
+def test_report_flags_a_critic_that_ranks_below_chance() -> None:
+    from deas_vla.recipes.demo import _diagnostic_notes
+
+    def ev(auc: float) -> dict:
+        return {
+            "v_start_auroc": auc,
+            "episodes": 10,
+            "success_rate": 0.3,
+            "q_calibration": {"pearson": 0.1, "mae": 10.5},
+            "support": [-54.8, 0.0],
+        }
+
+    good, bad, undefined = (_diagnostic_notes([], {"deas": ev(auc)})[0] for auc in (0.8, 0.143, float("nan")))
+    assert "10 held-out collection episodes (3 successful)" in good and "AUROC 0.800" in good
+    assert "Below chance" not in good and "Below chance" not in undefined
+    assert "AUROC 0.143" in bad and "Below chance" in bad and "--episodes" in bad
+
+
 def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     from deas_vla import Critic
     from deas_vla.data.load import load_rollouts
