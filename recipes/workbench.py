@@ -56,14 +56,16 @@ def policy_handle(source: str, task: str, seed: int) -> Any:
 
 
 def policy_sources(cfg: DemoConfig) -> dict[str, str]:
-    """Name -> source of every policy the chosen methods run, the actor under :data:`ACTOR`."""
+    """Name -> source of every policy the chosen methods run, the actor under :data:`ACTOR` when
+    a chosen method runs over it (``--methods base,awr,deas-base`` needs no ``bc-all``)."""
     run = cfg.run_dir
     out = {"base": "scripted" if cfg.policy == "scripted" else str(run / "diffusion_policy")}
     for name in cfg.policies_needed():
         if name in FINETUNED:
             out[name] = str(run / FINETUNED[name])
-    if cfg.fine_tunes:
-        out[ACTOR] = out["bc-all"]
+    actor = cfg.actor_name()
+    if actor in out:
+        out[ACTOR] = out[actor]
     return out
 
 

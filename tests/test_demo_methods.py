@@ -243,6 +243,26 @@ def test_demo_refuses_bad_options_with_one_error_line(
     assert not any(tmp_path.iterdir())  # refused before any work
 
 
+def test_policy_sources_name_the_actor_only_when_a_method_runs_over_it(tmp_path: Path) -> None:
+    from deas_vla.recipes.demo_config import DemoConfig
+    from deas_vla.recipes.workbench import policy_sources
+
+    def sources(*methods: str) -> dict[str, str]:
+        cfg = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), methods=methods)
+        return policy_sources(cfg.resolved())
+
+    run = tmp_path / "Lift-diffusion-quick"
+    # no method runs over the bc-all actor: it is neither trained nor named (this raised KeyError)
+    assert sources("filtered-bc", "awr", "deas-base") == {
+        "base": str(run / "diffusion_policy"),
+        "filtered-bc": str(run / "policy_filtered_bc"),
+        "awr": str(run / "policy_awr"),
+    }
+    assert sources("deas")[ACTOR] == str(run / "policy_bc_all")
+    scripted = DemoConfig(quick=True, output=str(tmp_path), methods=("deas",)).resolved()
+    assert policy_sources(scripted) == {"base": "scripted", ACTOR: "scripted"}
+
+
 def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
     from deas_vla.recipes.demo import demo_command, run_demo
     from deas_vla.recipes.demo_config import DemoConfig
