@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from deas_vla.metrics import auroc
-from deas_vla.recipes.stats import MethodResult, comparisons
+from deas_vla.recipes.stats import MethodResult, comparisons, format_p
 
 
 def _label(r: MethodResult) -> str:
@@ -37,7 +37,7 @@ def format_table(results: Sequence[MethodResult], title: str = "") -> str:
         lo, hi = r.interval
         c = comp.get(r.name)
         diff = f"{100 * c['difference']:+.1f}" if c else "-"
-        p = ("<0.001" if c["mcnemar_p"] < 0.001 else f"{c['mcnemar_p']:.3f}") if c else "-"
+        p = format_p(c["mcnemar_p"]) if c else "-"
         lines.append(
             f"{_label(r):<{width}} {100 * r.rate:>6.1f}% {f'{r.k}/{r.n}':>8} "
             f"[{100 * lo:5.1f}, {100 * hi:5.1f}] {diff:>8} {p:>7} {r.mean_length:>6.1f} {f'{r.cost}x':>5}"

@@ -242,7 +242,7 @@ def run_rounds(
 
 def summary_table(rounds: Sequence[dict[str, Any]]) -> str:
     """One line per round: the fine-tuned policy alone and guided, with intervals and McNemar p vs base."""
-    from deas_vla.recipes.stats import comparisons
+    from deas_vla.recipes.stats import comparisons, format_p
 
     header = f"{'round':>5}  {'fine-tuned alone (1x)':>30}  {'fine-tuned + DEAS best-of-N (Nx)':>34}"
     lines = [header, "-" * len(header)]
@@ -253,8 +253,8 @@ def summary_table(rounds: Sequence[dict[str, Any]]) -> str:
         for name in ROUND_METHODS:
             r = res[name]
             lo, hi = r.interval
-            p = comp[name]["mcnemar_p"]
-            cells.append(f"{100 * r.rate:5.1f}% [{100 * lo:4.1f}, {100 * hi:4.1f}] p={p:.3f}")
+            p = format_p(comp[name]["mcnemar_p"])
+            cells.append(f"{100 * r.rate:5.1f}% [{100 * lo:4.1f}, {100 * hi:4.1f}] p={p}")
         lines.append(f"{info['round']:>5}  {cells[0]:>30}  {cells[1]:>34}")
     return "\n".join(lines)
 

@@ -56,6 +56,11 @@ def discordant(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int]:
     return int((x & ~y).sum()), int((~x & y).sum())
 
 
+def format_p(p: float) -> str:
+    """A p-value as the tables print it: three decimals, ``<0.001`` below that (never ``0.000``)."""
+    return "<0.001" if p < 0.001 else f"{p:.3f}"
+
+
 def mcnemar_p(a: Sequence[bool], b: Sequence[bool]) -> float:
     """Two-sided exact McNemar p-value for paired binary outcomes ``a`` and ``b`` (same seeds)."""
     return mcnemar_exact(*discordant(a, b))
