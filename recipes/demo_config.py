@@ -76,11 +76,13 @@ FULL: dict[str, Any] = {
 }
 #: per setting (``scripted``, ``diffusion``, ``pixels``), on top of them. Quick scripted: 200
 #: rollouts and 150 evaluation episodes (chosen on dev seeds: with 100 rollouts and 40 episodes the
-#: table could not carry its claim); pixels: LeRobot's ResNet-18 on CPU takes ~0.25 s per BC step at
-#: 64 px, batch 32
+#: table could not carry its claim); quick diffusion: 300 rollouts of a base cloned from 100 BC
+#: rollouts (on dev seeds, 100 rollouts gave a critic below chance, held-out AUROC 0.14, and no gain;
+#: 300 gave AUROC 0.66 and best-of-N over the base 70.0% vs 25.0%); pixels: LeRobot's ResNet-18 on
+#: CPU takes ~0.25 s per BC step at 64 px, batch 32
 QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {"episodes": 200, "eval_episodes": 150},
-    "diffusion": {},
+    "diffusion": {"episodes": 300, "bc_episodes": 100},
     "pixels": {"episodes": 60, "eval_episodes": 30, "bc_steps": 1500, "camera_size": 64, "bc_batch_size": 32},
 }
 FULL_BY_SETTING: dict[str, dict[str, Any]] = {
@@ -117,12 +119,14 @@ class DemoConfig(ExecutorOptions):
         "(successful guided rollouts)",
     )
     episodes: int | None = option(
-        None, help="rollouts for the critic (quick: scripted 200, diffusion 100, pixels 60; full 300)"
+        None, help="rollouts for the critic (quick: scripted 200, diffusion 300, pixels 60; full 300)"
     )
     eval_episodes: int | None = option(
         None, help="evaluation episodes per method (quick: scripted 150, diffusion 40, pixels 30; full 150)"
     )
-    bc_episodes: int | None = option(None, help="scripted rollouts for diffusion BC (quick 40, full 150)")
+    bc_episodes: int | None = option(
+        None, help="scripted rollouts for diffusion BC (quick: diffusion 100, pixels 40; full 150)"
+    )
     bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, full 4000)")
     finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick 500, full 2000)")
     finetune_lr: float = option(3e-4, help="fine-tuning learning rate (the base trains at 1e-3)")
