@@ -56,8 +56,9 @@ def policy_handle(source: str, task: str, seed: int) -> Any:
 
 
 def policy_sources(cfg: DemoConfig) -> dict[str, str]:
-    """Name -> source of every policy the chosen methods run, the actor under :data:`ACTOR` when
-    a chosen method runs over it (``--methods base,awr,deas-base`` needs no ``bc-all``)."""
+    """Name -> source of every policy the chosen methods run; the actor (``bc-all`` where
+    fine-tuned, else the base) also under :data:`ACTOR` when it is one of them
+    (``--policy diffusion --methods base,awr,deas-base`` runs no ``bc-all``)."""
     run = cfg.run_dir
     out = {"base": "scripted" if cfg.policy == "scripted" else str(run / "diffusion_policy")}
     for name in cfg.policies_needed():
