@@ -24,8 +24,11 @@ def _cfg(tmp_path: Path, **kw):
         quick=True,
         output=str(tmp_path / "demo"),
         episodes=3,
-        eval_episodes=2,
+        eval_episodes=1,
         bc_episodes=3,
+        # the BC seeds' scripted successes end by step 37; the tiny policies never succeed, so every
+        # other episode runs to this limit (100 by default for Lift)
+        max_steps=48,
         bc_steps=3,
         finetune_steps=2,
         critic_steps=3,

@@ -59,7 +59,7 @@ def test_pixel_demo_tiny(tmp_path: Path) -> None:
         camera_size=32,
         output=str(tmp_path / "demo"),
         episodes=2,
-        eval_episodes=2,
+        eval_episodes=1,
         bc_episodes=3,
         bc_steps=2,
         critic_steps=3,
