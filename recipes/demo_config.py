@@ -54,7 +54,9 @@ QUICK: dict[str, Any] = {
     "eval_episodes": 40,
     "bc_episodes": 40,
     "bc_steps": 3000,
-    "finetune_steps": 500,
+    # fine-tuning runs only for the diffusion base on state; on dev seeds, round 2's policy fine-tuned
+    # on the guided successes alone went from 30.0% (500 steps) to 50.0% (2000) against a 25.0% base
+    "finetune_steps": 2000,
     "critic_steps": 1000,
     "critic_width": 256,
     "critic_depth": 3,
@@ -128,7 +130,7 @@ class DemoConfig(ExecutorOptions):
         None, help="scripted rollouts for diffusion BC (quick: diffusion 100, pixels 40; full 150)"
     )
     bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, full 4000)")
-    finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick 500, full 2000)")
+    finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick and full 2000)")
     finetune_lr: float = option(3e-4, help="fine-tuning learning rate (the base trains at 1e-3)")
     critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000)")
     critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")
