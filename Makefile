@@ -9,6 +9,9 @@ PY311 ?= $(shell for p in python3.11 $$HOME/.pyenv/versions/3.11*/bin/python3.11
 VENV := .venv
 CORE_VENV := .venv-core
 PYTEST_ARGS ?=
+# pytest-xdist workers: most tests step robosuite or a tiny model in one Python thread, so two
+# workers use both cores of a 2-core CI machine (`make test PYTEST_WORKERS=0` runs in one process)
+PYTEST_WORKERS ?= 2
 
 .PHONY: setup demo test test-full test-core lint bench clean
 
@@ -48,11 +51,11 @@ else
 endif
 
 test-full: $(VENV)/.installed
-	MUJOCO_GL=egl $(VENV)/bin/python -m pytest -q $(PYTEST_ARGS)
+	MUJOCO_GL=egl $(VENV)/bin/python -m pytest -q -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 test-core: $(CORE_VENV)/.installed
 	$(CORE_VENV)/bin/python -c "import sys, deas_vla; heavy = {'lerobot', 'robosuite', 'transformers', 'mujoco'} & set(sys.modules); assert not heavy, heavy"
-	$(CORE_VENV)/bin/python -m pytest -q tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py \
+	$(CORE_VENV)/bin/python -m pytest -q -n $(PYTEST_WORKERS) tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py \
 		tests/test_objective.py tests/test_train_hardening.py tests/test_cli.py $(PYTEST_ARGS)
 
 lint: $(VENV)/.installed
