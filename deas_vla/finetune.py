@@ -74,7 +74,18 @@ from deas_vla.weights import (
 WEIGHTINGS = ("sample", "loss")
 CONFIG_FILE = "finetune_config.json"
 WEIGHTS_FILE = "weights.json"
-_RESUMABLE_CHANGES = {"steps", "resume", "progress", "save_every", "log_every", "output", "num_workers"}
+# (the frame cache never changes what a batch holds, so its settings may change on --resume too)
+_RESUMABLE_CHANGES = {
+    "steps",
+    "resume",
+    "progress",
+    "save_every",
+    "log_every",
+    "output",
+    "num_workers",
+    "cache_frames",
+    "camera_cache_mb",
+}
 # fields holding paths: compared resolved on --resume
 _PATH_FIELDS = ("policy", "policy_config", "dataset", "scores", "critic")
 
@@ -111,7 +122,12 @@ class FinetuneConfig:
     seed: int = option(0, help="random seed (batches, noise, fresh weights)")
     num_workers: int = option(0, help="DataLoader worker processes")
     cache_frames: bool = option(
-        True, help="keep decoded frames of datasets without cameras in memory (each frame read once)"
+        True,
+        help="keep decoded frames in memory, each read once (camera images as uint8, up to "
+        "--camera-cache-mb; each DataLoader worker keeps its own)",
+    )
+    camera_cache_mb: int = option(
+        2048, help="memory for decoded camera images of --cache-frames, in MiB (0: decode every time)"
     )
     device: str | None = option(None, help="cpu or cuda (default: what accelerate picks)")
     save_every: int = option(500, help="checkpoint every N steps")
@@ -150,6 +166,7 @@ class FinetuneConfig:
             ("--save-every", self.save_every, 1),
             ("--log-every", self.log_every, 1),
             ("--num-workers", self.num_workers, 0),
+            ("--camera-cache-mb", self.camera_cache_mb, 0),
         ):
             if value < low:
                 raise DeasError(f"{flag} must be >= {low}, got {value}")
@@ -280,12 +297,21 @@ def _check_features(policy_cfg: Any, datasets: list[Any], names: list[str]) -> N
 
 
 class FrameSource(torch.utils.data.Dataset):
-    """The mixed datasets as one map-style dataset of ``(row, item)``; items of camera-less datasets memoised."""
+    """The mixed datasets as one map-style dataset of ``(row, item)``, items memoised when ``cache``.
 
-    def __init__(self, datasets: list[Any], cache: bool) -> None:
+    Items of datasets without cameras are kept as they are. Camera images (float ``(..., C, H, W)``
+    in [0, 1], decoded from 8-bit video or image files) are kept as uint8, a quarter of the memory,
+    until ``camera_cache_mb`` is used up; later frames are decoded on every read. An image that is
+    not exactly ``k / 255`` is kept as float, so a cached item always equals a fresh read.
+    """
+
+    def __init__(self, datasets: list[Any], cache: bool, camera_cache_mb: float = 0) -> None:
         self.datasets = datasets
         self.offsets = np.cumsum([0] + [len(d) for d in datasets])
-        self.cacheable = [cache and not d.meta.camera_keys for d in datasets]
+        self.cache = cache
+        self.camera_keys = [tuple(d.meta.camera_keys) for d in datasets]
+        self.camera_budget = int(camera_cache_mb * 2**20)
+        self.camera_bytes = 0
         self._cache: dict[int, dict] = {}
 
     def __len__(self) -> int:
@@ -293,13 +319,34 @@ class FrameSource(torch.utils.data.Dataset):
 
     def __getitem__(self, row: int) -> tuple[int, dict]:
         row = int(row)
-        item = self._cache.get(row)
-        if item is None:
-            k = int(np.searchsorted(self.offsets, row, side="right") - 1)
-            item = self.datasets[k][row - int(self.offsets[k])]
-            if self.cacheable[k]:
+        k = int(np.searchsorted(self.offsets, row, side="right") - 1)
+        cams = self.camera_keys[k]
+        kept = self._cache.get(row)
+        if kept is not None:
+            return row, {key: _unpack_image(v) if key in cams else v for key, v in kept.items()}
+        item = self.datasets[k][row - int(self.offsets[k])]
+        if self.cache:
+            if not cams:
                 self._cache[row] = item
+            else:
+                packed = {key: _pack_image(v) if key in cams else v for key, v in item.items()}
+                size = sum(packed[key].nbytes for key in cams if key in packed)
+                if self.camera_bytes + size <= self.camera_budget:
+                    self._cache[row] = packed
+                    self.camera_bytes += size
         return row, item
+
+
+def _pack_image(x: torch.Tensor) -> torch.Tensor:
+    """A decoded image as uint8 when that is lossless (``x == k / 255``), else ``x`` itself."""
+    if x.dtype != torch.float32:
+        return x
+    u = (x * 255).round().clamp(0, 255).to(torch.uint8)
+    return u if torch.equal(u.to(x.dtype) / 255, x) else x
+
+
+def _unpack_image(x: torch.Tensor) -> torch.Tensor:
+    return x.to(torch.float32) / 255 if x.dtype == torch.uint8 else x
 
 
 def step_batch(weights_cdf: torch.Tensor, batch_size: int, seed: int, step: int) -> torch.Tensor:
@@ -583,7 +630,7 @@ def finetune(cfg: FinetuneConfig) -> Path:
         save_config(cfg, out / CONFIG_FILE)
         atomic_write_json({"stats": stats, "datasets": notes}, out / WEIGHTS_FILE)
 
-    source = FrameSource(datasets, cfg.cache_frames)
+    source = FrameSource(datasets, cfg.cache_frames, cfg.camera_cache_mb)
     collate = _collate(datasets)
     loader = torch.utils.data.DataLoader(
         source,

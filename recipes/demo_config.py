@@ -81,8 +81,9 @@ FULL: dict[str, Any] = {
 #: table could not carry its claim); quick diffusion: 300 rollouts of a base cloned from 100 BC
 #: rollouts (on dev seeds, 100 rollouts gave a critic below chance, held-out AUROC 0.14, and no gain;
 #: 300 gave AUROC 0.66 and best-of-N over the base 70.0% vs 25.0%); pixels: one BC step at 64 px,
-#: batch 32, takes ~1.5 s on one CPU thread (ResNet-18 forward + backward 0.7 s, the rest of the
-#: policy 0.4 s, decoding 32 video frames 0.45 s), so 1500 steps are ~40 min
+#: batch 32, took ~1.5 s on one CPU thread (ResNet-18 forward + backward 0.7 s, the rest of the
+#: policy 0.4 s, decoding 32 video frames 0.45 s, which finetune's frame cache now does once per
+#: frame), so 1500 steps are ~30-40 min
 QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {"episodes": 200, "eval_episodes": 150},
     "diffusion": {"episodes": 300, "bc_episodes": 100},

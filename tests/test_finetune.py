@@ -423,3 +423,99 @@ def test_bad_flags_and_policies_give_one_error_line(data, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert err and err[-1].startswith("error: ") and message in err[-1], (flags, err)
     assert not (tmp / "flags" / "model.safetensors").exists()
+
+
+# ---- the frame cache ------------------------------------------------------------------------------
+class _CountingDataset:
+    """A LeRobotDataset seen through FrameSource's eyes (``meta``, ``len``, ``[i]``), counting reads."""
+
+    def __init__(self, ds) -> None:
+        self.ds, self.meta, self.reads = ds, ds.meta, []
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def __getitem__(self, i: int) -> dict:
+        self.reads.append(int(i))
+        return self.ds[i]
+
+
+def test_frame_cache_keeps_decoded_video_frames_as_uint8_within_its_budget(tmp_path):
+    """A video dataset written by lerobot: each frame is decoded once while the budget lasts, and a
+    cached item equals a fresh read exactly (images as float32 in [0, 1], everything else as is)."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from deas_vla.finetune import FrameSource, _pack_image
+    from tests.test_embeddings import FRONT, WRIST, episode_frames, write_camera_dataset
+
+    root = write_camera_dataset(tmp_path / "video", episode_frames([4, 5]))
+    fresh = LeRobotDataset("local/video", root=root, delta_timestamps={"action": [0.0, 0.1]})
+    frame_bytes = 3 * 32 * 32 + 3 * 24 * 32  # both cameras as uint8
+
+    def items_equal(a: dict, b: dict) -> bool:
+        assert a.keys() == b.keys()
+        return all(
+            torch.equal(a[k], b[k]) and a[k].dtype == b[k].dtype if torch.is_tensor(a[k]) else a[k] == b[k]
+            for k in a
+        )
+
+    counted = _CountingDataset(
+        LeRobotDataset("local/video", root=root, delta_timestamps={"action": [0.0, 0.1]})
+    )
+    source = FrameSource([counted], cache=True, camera_cache_mb=1)
+    for _ in range(2):
+        for row in range(len(source)):
+            got_row, item = source[row]
+            assert got_row == row and items_equal(item, fresh[row])
+            assert item[FRONT].dtype == torch.float32 and item[FRONT].shape == (3, 32, 32)
+    assert counted.reads == list(range(9))  # the second pass decoded nothing
+    assert source.camera_bytes == 9 * frame_bytes
+
+    # a budget of 4 frames: rows 0..3 are kept, the rest is decoded on every read
+    counted = _CountingDataset(fresh)
+    source = FrameSource([counted], cache=True, camera_cache_mb=4.5 * frame_bytes / 2**20)
+    for _ in range(2):
+        for row in range(9):
+            assert items_equal(source[row][1], fresh[row])
+    assert counted.reads == list(range(9)) + list(range(4, 9))
+    assert source.camera_bytes == 4 * frame_bytes
+
+    counted = _CountingDataset(fresh)
+    source = FrameSource([counted], cache=True, camera_cache_mb=0)
+    source[0], source[0]
+    assert counted.reads == [0, 0] and source.camera_bytes == 0
+
+    # an image that is not k / 255 stays float: the cache never rounds a value
+    x = torch.full((3, 2, 2), 0.5)
+    assert _pack_image(x) is x
+    k = torch.arange(12, dtype=torch.float32).reshape(3, 2, 2) / 255
+    assert _pack_image(k).dtype == torch.uint8
+    assert WRIST in fresh.meta.camera_keys
+
+
+def test_camera_cache_flag_is_checked_and_a_run_saved_without_it_resumes(data):
+    """``--camera-cache-mb`` below 0 is refused; a run whose saved config predates the flag (or had
+    other cache settings) resumes, since the cache never changes what a batch holds."""
+    from deas_vla.finetune import CONFIG_FILE, finetune
+
+    with pytest.raises(DeasError, match="--camera-cache-mb must be >= 0"):
+        _cfg(data, policy_config=str(data["act"]), camera_cache_mb=-1).validate()
+    out = data["tmp"] / "act-cache-resume"
+    finetune(_cfg(data, policy_config=str(data["act"]), steps=2, save_every=1, output=str(out)))
+    saved = json.loads((out / CONFIG_FILE).read_text())
+    del saved["camera_cache_mb"]  # as written before the flag existed
+    (out / CONFIG_FILE).write_text(json.dumps(saved))
+    finetune(
+        _cfg(
+            data,
+            policy_config=str(data["act"]),
+            steps=3,
+            save_every=1,
+            output=str(out),
+            resume=True,
+            cache_frames=False,
+            camera_cache_mb=0,
+        )
+    )
+    steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert max(steps) == 3

@@ -1,0 +1,146 @@
+"""``finetune``'s frame cache on a camera dataset against decoding every frame at every step, in one process.
+
+The naive way is what ``LeRobotDataset`` does on its own: every read decodes the frame from the
+episode's video. ``finetune`` keeps decoded camera images as uint8 (``--camera-cache-mb``), so a
+frame is decoded once. Both train the demo's pixel Diffusion policy (LeRobot's ResNet-18, random
+weights, U-Net 32/64/128, H = 16) from a fresh config on the same LeRobot v3.0 video dataset
+written by lerobot, at 64 px and batch 32 as ``deas-vla demo --observation pixels --quick``.
+Frames/s are measured after a warm-up window long enough for the cache to hold almost every frame.
+It also prints the cost of one read, decoded and cached.
+
+Run: ``.venv/bin/python benchmarks/frame_cache_camera.py [--steps 70 --warmup 40 --episodes 8]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+CAMERA = "observation.images.agentview"
+
+
+def write_video_dataset(root: Path, episodes: int, frames: int, size: int) -> Path:
+    """Moving smooth images (a video codec keeps them) + state + 7-D actions, by lerobot's writer."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        CAMERA: {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]},
+        "observation.state": {"dtype": "float32", "shape": (9,), "names": None},
+        "action": {"dtype": "float32", "shape": (7,), "names": None},
+    }
+    rng = np.random.default_rng(0)
+    yy, xx = np.mgrid[0:size, 0:size]
+    ds = LeRobotDataset.create("local/bench", fps=20, features=features, root=root, use_videos=True)
+    for e in range(episodes):
+        for t in range(frames):
+            base = 127 + 100 * np.sin((xx + 3 * t + 7 * e) / 9.0) * np.cos(yy / 11.0)
+            image = np.stack([base, base[:, ::-1], 255 - base], axis=-1).clip(0, 255).astype(np.uint8)
+            ds.add_frame(
+                {
+                    CAMERA: image,
+                    "observation.state": rng.normal(size=9).astype(np.float32),
+                    "action": rng.uniform(-1, 1, 7).astype(np.float32),
+                    "task": "lift",
+                }
+            )
+        ds.save_episode()
+    ds.finalize()
+    return root
+
+
+def read_costs(dataset: Path) -> tuple[float, float]:
+    """Seconds per read: the first pass decodes every frame, the second reads the cache."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from deas_vla.finetune import FrameSource
+
+    ds = LeRobotDataset("local/bench", root=dataset, delta_timestamps={"action": [i / 20 for i in range(16)]})
+    source = FrameSource([ds], cache=True, camera_cache_mb=2048)
+    times = []
+    for _ in range(2):
+        t0 = time.perf_counter()
+        for row in range(len(source)):
+            source[row]
+        times.append((time.perf_counter() - t0) / len(source))
+    return times[0], times[1]
+
+
+def finetune_rate(
+    dataset: Path, config: Path, out: Path, steps: int, batch: int, warmup: int, mb: int
+) -> float:
+    from deas_vla.finetune import FinetuneConfig, finetune
+
+    finetune(
+        FinetuneConfig(
+            dataset=[str(dataset)],
+            policy_config=str(config),
+            mode="bc",
+            steps=steps,
+            batch_size=batch,
+            log_every=warmup,
+            save_every=10**9,
+            camera_cache_mb=mb,
+            output=str(out),
+            progress=False,
+            device="cpu",
+        )
+    )
+    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    timed = rows[1:]  # after the warm-up window
+    frames = sum((r["step"] - p["step"]) * batch for p, r in zip(rows, timed, strict=False))
+    seconds = sum(
+        (r["step"] - p["step"]) * batch / r["frames_per_s"] for p, r in zip(rows, timed, strict=False)
+    )
+    return frames / seconds
+
+
+def main() -> None:
+    from deas_vla.recipes.diffusion import write_policy_config
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=70)
+    ap.add_argument("--warmup", type=int, default=40)
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--frames", type=int, default=30)
+    ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        ds = write_video_dataset(tmp / "ds", args.episodes, args.frames, args.size)
+        decoded, cached = read_costs(ds)
+        config = write_policy_config(
+            tmp / "cfg",
+            state_dim=9,
+            env_dim=None,
+            action_dim=7,
+            horizon=16,
+            camera="agentview",
+            camera_size=args.size,
+        )
+        naive = finetune_rate(ds, config, tmp / "naive", args.steps, args.batch, args.warmup, 0)
+        fast = finetune_rate(ds, config, tmp / "cache", args.steps, args.batch, args.warmup, 2048)
+    n = args.episodes * args.frames
+    print(
+        f"one read of a {args.size} px frame: decoded {decoded * 1e3:.2f} ms, cached {cached * 1e3:.3f} ms "
+        f"({decoded / cached:.0f}x), {n} frames"
+    )
+    print(f"finetune, every frame decoded (--camera-cache-mb 0): {naive:7.1f} frames/s")
+    print(
+        f"finetune, decoded frames cached as uint8:            {fast:7.1f} frames/s  ratio {fast / naive:.2f}x"
+    )
+
+
+if __name__ == "__main__":
+    main()
