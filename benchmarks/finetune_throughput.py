@@ -84,25 +84,27 @@ def plain_loop(dataset: Path, config: Path, steps: int, batch: int, warmup: int)
 
 
 def finetune_rate(
-    dataset: Path, scores: Path, config: Path, out: Path, steps: int, batch: int, warmup: int, cache: bool
+    dataset: Path, scores: Path | None, config: Path, out: Path, steps: int, batch: int, warmup: int, **options
 ) -> float:
+    """Frames/s of ``finetune`` from a fresh ``config`` after the first ``warmup`` steps; AWR weights
+    from ``scores`` (plain BC without); ``options`` go to ``FinetuneConfig`` (e.g. ``cache_frames``)."""
     from deas_vla.finetune import FinetuneConfig, finetune
 
     finetune(
         FinetuneConfig(
             dataset=[str(dataset)],
             policy_config=str(config),
-            scores=[str(scores)],
-            mode="awr",
+            scores=[] if scores is None else [str(scores)],
+            mode="bc" if scores is None else "awr",
             steps=steps,
             batch_size=batch,
             log_every=warmup,
             save_every=10**9,
-            cache_frames=cache,
             scheduler=False,
             output=str(out),
             progress=False,
             device="cpu",
+            **options,
         )
     )
     rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
@@ -133,8 +135,9 @@ def main() -> None:
         scores = write_scores(ds, tmp / "scores", np.random.default_rng(0).normal(size=n))
         config = diffusion_config(tmp / "cfg")
         plain = plain_loop(ds, config, args.steps, args.batch, args.warmup)
-        cached = finetune_rate(ds, scores, config, tmp / "ft", args.steps, args.batch, args.warmup, True)
-        uncached = finetune_rate(ds, scores, config, tmp / "ft2", args.steps, args.batch, args.warmup, False)
+        run = (args.steps, args.batch, args.warmup)
+        cached = finetune_rate(ds, scores, config, tmp / "ft", *run, cache_frames=True)
+        uncached = finetune_rate(ds, scores, config, tmp / "ft2", *run, cache_frames=False)
     print(f"plain LeRobotDataset + DataLoader loop: {plain:8.1f} frames/s")
     print(f"finetune (AWR sampling, frame cache):   {cached:8.1f} frames/s  ratio {cached / plain:.2f}x")
     print(f"finetune (AWR sampling, no cache):      {uncached:8.1f} frames/s  ratio {uncached / plain:.2f}x")

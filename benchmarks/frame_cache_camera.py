@@ -14,7 +14,6 @@ Run: ``.venv/bin/python benchmarks/frame_cache_camera.py [--steps 70 --warmup 40
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import tempfile
 import time
@@ -24,6 +23,8 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.finetune_throughput import finetune_rate  # noqa: E402
 
 CAMERA = "observation.images.agentview"
 
@@ -74,35 +75,6 @@ def read_costs(dataset: Path) -> tuple[float, float]:
     return times[0], times[1]
 
 
-def finetune_rate(
-    dataset: Path, config: Path, out: Path, steps: int, batch: int, warmup: int, mb: int
-) -> float:
-    from deas_vla.finetune import FinetuneConfig, finetune
-
-    finetune(
-        FinetuneConfig(
-            dataset=[str(dataset)],
-            policy_config=str(config),
-            mode="bc",
-            steps=steps,
-            batch_size=batch,
-            log_every=warmup,
-            save_every=10**9,
-            camera_cache_mb=mb,
-            output=str(out),
-            progress=False,
-            device="cpu",
-        )
-    )
-    rows = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    timed = rows[1:]  # after the warm-up window
-    frames = sum((r["step"] - p["step"]) * batch for p, r in zip(rows, timed, strict=False))
-    seconds = sum(
-        (r["step"] - p["step"]) * batch / r["frames_per_s"] for p, r in zip(rows, timed, strict=False)
-    )
-    return frames / seconds
-
-
 def main() -> None:
     from deas_vla.recipes.diffusion import write_policy_config
 
@@ -129,8 +101,9 @@ def main() -> None:
             camera="agentview",
             camera_size=args.size,
         )
-        naive = finetune_rate(ds, config, tmp / "naive", args.steps, args.batch, args.warmup, 0)
-        fast = finetune_rate(ds, config, tmp / "cache", args.steps, args.batch, args.warmup, 2048)
+        run = (args.steps, args.batch, args.warmup)
+        naive = finetune_rate(ds, None, config, tmp / "naive", *run, camera_cache_mb=0)
+        fast = finetune_rate(ds, None, config, tmp / "cache", *run, camera_cache_mb=2048)
     n = args.episodes * args.frames
     print(
         f"one read of a {args.size} px frame: decoded {decoded * 1e3:.2f} ms, cached {cached * 1e3:.3f} ms "
