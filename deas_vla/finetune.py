@@ -330,23 +330,35 @@ class FrameSource(torch.utils.data.Dataset):
                 self._cache[row] = item
             else:
                 packed = {key: _pack_image(v) if key in cams else v for key, v in item.items()}
-                size = sum(packed[key].nbytes for key in cams if key in packed)
+                size = sum(_nbytes(packed[key]) for key in cams if key in packed)
                 if self.camera_bytes + size <= self.camera_budget:
                     self._cache[row] = packed
                     self.camera_bytes += size
         return row, item
 
 
-def _pack_image(x: torch.Tensor) -> torch.Tensor:
-    """A decoded image as uint8 when that is lossless (``x == k / 255``), else ``x`` itself."""
-    if x.dtype != torch.float32:
+@dataclasses.dataclass(frozen=True)
+class _Uint8Image:
+    """A float32 image in [0, 1] kept as its 8-bit values ``(..., C, H, W)``."""
+
+    values: torch.Tensor
+
+
+def _pack_image(x: Any) -> Any:
+    """A decoded image as :class:`_Uint8Image` when that is lossless (``x == k / 255``), else ``x``."""
+    if not torch.is_tensor(x) or x.dtype != torch.float32:
         return x
     u = (x * 255).round().clamp(0, 255).to(torch.uint8)
-    return u if torch.equal(u.to(x.dtype) / 255, x) else x
+    return _Uint8Image(u) if torch.equal(u.to(torch.float32) / 255, x) else x
 
 
-def _unpack_image(x: torch.Tensor) -> torch.Tensor:
-    return x.to(torch.float32) / 255 if x.dtype == torch.uint8 else x
+def _unpack_image(x: Any) -> Any:
+    return x.values.to(torch.float32) / 255 if isinstance(x, _Uint8Image) else x
+
+
+def _nbytes(x: Any) -> int:
+    t = x.values if isinstance(x, _Uint8Image) else x
+    return int(t.nbytes) if torch.is_tensor(t) else 0
 
 
 def step_batch(weights_cdf: torch.Tensor, batch_size: int, seed: int, step: int) -> torch.Tensor:

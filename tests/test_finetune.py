@@ -445,7 +445,7 @@ def test_frame_cache_keeps_decoded_video_frames_as_uint8_within_its_budget(tmp_p
     cached item equals a fresh read exactly (images as float32 in [0, 1], everything else as is)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from deas_vla.finetune import FrameSource, _pack_image
+    from deas_vla.finetune import FrameSource, _pack_image, _unpack_image
     from tests.test_embeddings import FRONT, WRIST, episode_frames, write_camera_dataset
 
     root = write_camera_dataset(tmp_path / "video", episode_frames([4, 5]))
@@ -489,7 +489,9 @@ def test_frame_cache_keeps_decoded_video_frames_as_uint8_within_its_budget(tmp_p
     x = torch.full((3, 2, 2), 0.5)
     assert _pack_image(x) is x
     k = torch.arange(12, dtype=torch.float32).reshape(3, 2, 2) / 255
-    assert _pack_image(k).dtype == torch.uint8
+    assert _pack_image(k).values.dtype == torch.uint8
+    raw = torch.zeros((3, 2, 2), dtype=torch.uint8)  # an image already stored as integers stays so
+    assert _pack_image(raw) is raw and _unpack_image(raw) is raw
     assert WRIST in fresh.meta.camera_keys
 
 
