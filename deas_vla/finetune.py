@@ -328,7 +328,8 @@ class FrameSource(torch.utils.data.Dataset):
         if self.cache:
             if not cams:
                 self._cache[row] = item
-            else:
+            elif self.camera_bytes + sum(item[key].numel() for key in cams if key in item) <= self.camera_budget:
+                # (checked at one byte per value first, so a full cache costs no packing per read)
                 packed = {key: _pack_image(v) if key in cams else v for key, v in item.items()}
                 size = sum(_nbytes(packed[key]) for key in cams if key in packed)
                 if self.camera_bytes + size <= self.camera_budget:
