@@ -3,8 +3,9 @@
 The naive way is what ``LeRobotDataset`` does on its own: every read decodes the frame from the
 episode's video. ``finetune`` keeps decoded camera images as uint8 (``--camera-cache-mb``), so a
 frame is decoded once. Both train the demo's pixel Diffusion policy (LeRobot's ResNet-18, random
-weights, U-Net 32/64/128, H = 16) from a fresh config on the same LeRobot v3.0 video dataset
-written by lerobot, at 64 px and batch 32 as ``deas-vla demo --observation pixels --quick``.
+weights, U-Net 32/64/128, H = 16) from a fresh config on the same LeRobot v3.0 video dataset,
+``embed_throughput``'s moving images written by lerobot, at 64 px and batch 32 as ``deas-vla demo
+--observation pixels --quick``.
 Frames/s are measured after a warm-up window long enough for the cache to hold almost every frame.
 It also prints the cost of one read, decoded and cached.
 
@@ -19,43 +20,12 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.embed_throughput import CAMERA, write_dataset  # noqa: E402
 from benchmarks.finetune_throughput import finetune_rate  # noqa: E402
-
-CAMERA = "observation.images.agentview"
-
-
-def write_video_dataset(root: Path, episodes: int, frames: int, size: int) -> Path:
-    """Moving smooth images (a video codec keeps them) + state + 7-D actions, by lerobot's writer."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    features = {
-        CAMERA: {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (9,), "names": None},
-        "action": {"dtype": "float32", "shape": (7,), "names": None},
-    }
-    rng = np.random.default_rng(0)
-    yy, xx = np.mgrid[0:size, 0:size]
-    ds = LeRobotDataset.create("local/bench", fps=20, features=features, root=root, use_videos=True)
-    for e in range(episodes):
-        for t in range(frames):
-            base = 127 + 100 * np.sin((xx + 3 * t + 7 * e) / 9.0) * np.cos(yy / 11.0)
-            image = np.stack([base, base[:, ::-1], 255 - base], axis=-1).clip(0, 255).astype(np.uint8)
-            ds.add_frame(
-                {
-                    CAMERA: image,
-                    "observation.state": rng.normal(size=9).astype(np.float32),
-                    "action": rng.uniform(-1, 1, 7).astype(np.float32),
-                    "task": "lift",
-                }
-            )
-        ds.save_episode()
-    ds.finalize()
-    return root
 
 
 def read_costs(dataset: Path) -> tuple[float, float]:
@@ -64,7 +34,7 @@ def read_costs(dataset: Path) -> tuple[float, float]:
 
     from deas_vla.finetune import FrameSource
 
-    ds = LeRobotDataset("local/bench", root=dataset, delta_timestamps={"action": [i / 20 for i in range(16)]})
+    ds = LeRobotDataset("deas/bench", root=dataset, delta_timestamps={"action": [i / 20 for i in range(16)]})
     source = FrameSource([ds], cache=True, camera_cache_mb=2048)
     times = []
     for _ in range(2):
@@ -90,15 +60,15 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        ds = write_video_dataset(tmp / "ds", args.episodes, args.frames, args.size)
+        ds = write_dataset(tmp / "ds", args.episodes, args.frames, args.size)
         decoded, cached = read_costs(ds)
         config = write_policy_config(
             tmp / "cfg",
-            state_dim=9,
+            state_dim=8,
             env_dim=None,
             action_dim=7,
             horizon=16,
-            camera="agentview",
+            camera=CAMERA.removeprefix("observation.images."),
             camera_size=args.size,
         )
         run = (args.steps, args.batch, args.warmup)

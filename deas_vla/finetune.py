@@ -322,6 +322,8 @@ class FrameSource(torch.utils.data.Dataset):
         k = int(np.searchsorted(self.offsets, row, side="right") - 1)
         cams = self.camera_keys[k]
         kept = self._cache.get(row)
+        if kept is not None and not cams:
+            return row, kept
         if kept is not None:
             return row, {key: _unpack_image(v) if key in cams else v for key, v in kept.items()}
         item = self.datasets[k][row - int(self.offsets[k])]
