@@ -186,7 +186,11 @@ class RoboCasaEnv:
         self.task = str(ep_meta().get("lang", "")) if callable(ep_meta) else ""
         return self.lerobot_obs()
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool]:
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any], float, bool, bool]:
+        """One ``(12,)`` action; ``(obs, reward, success, done)``. ``observe`` is :func:`run_episode`'s
+        hint that nobody reads this step's images: unlike the robosuite demo env, this env renders its
+        cameras on every step all the same (its sensors are not deferred)."""
+        del observe
         a = np.asarray(action, dtype=np.float64).reshape(-1)
         if a.shape[0] != ACTION_DIM:
             raise DeasError(f"RoboCasa {ROBOT} takes {ACTION_DIM}-dim actions, got {a.shape[0]}")

@@ -18,7 +18,9 @@ Observations come back in two vocabularies:
 
 The episode loop lives in :func:`run_episode`: a chunk policy is asked for a chunk at a decision
 step and its actions are executed in order; an episode ends at success (terminal) or at the time
-limit (not terminal).
+limit (not terminal). When the frames are not recorded (evaluation), cameras render only on the
+steps whose observation the policy reads next: ``step(action, observe=False)`` skips the render,
+which on a CPU machine's software EGL is almost all of a pixel episode's time.
 """
 
 from __future__ import annotations
@@ -150,6 +152,29 @@ class RobosuiteEnv:
         self.action_high = np.asarray(high, dtype=np.float32)
         self.raw: dict[str, np.ndarray] = {}
         self.steps = 0
+        self._observe = True  # whether the cameras render on the current env step
+        if cams:
+            self._defer_renders()
+
+    def _defer_renders(self) -> None:
+        """Wrap each camera's robosuite sensor so that it renders only while ``self._observe`` is
+        set; otherwise it returns a black frame, which :meth:`lerobot_obs` never hands out.
+
+        The sensor keeps its place in robosuite's observable (sampling times, caches), so an
+        observed step's image is the one robosuite would have rendered anyway."""
+        from robosuite.utils.observables import sensor
+
+        size = self.config.camera_size
+        for cam in self.config.cameras:
+            name = f"{cam}_image"
+            render = self.env._observables[name]._sensor  # robosuite has no public getter for it
+            blank = np.zeros((size, size, 3), dtype=np.uint8)
+
+            @sensor(modality=render.__modality__)
+            def deferred(obs_cache: dict, render: Callable = render, blank: np.ndarray = blank) -> np.ndarray:
+                return render(obs_cache) if self._observe else blank
+
+            self.env.modify_observable(name, "sensor", deferred)
 
     @property
     def task(self) -> str:
@@ -170,16 +195,24 @@ class RobosuiteEnv:
         self.steps = 0
         return self.lerobot_obs()
 
-    def step(self, action: np.ndarray) -> tuple[dict[str, Any], float, bool, bool]:
+    def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any], float, bool, bool]:
         """Apply one ``(A,)`` action. Returns ``(obs, reward, success, done)``.
 
         ``reward`` is 1.0 on success and 0.0 otherwise; ``done`` is true at success or when
-        the time limit is reached.
+        the time limit is reached. ``observe=False``: nobody reads this step's camera images, so
+        they are not rendered and ``obs`` has no ``observation.images.*`` keys (state keys stay).
         """
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(-1), self.action_low, self.action_high)
         if a.shape[0] != self.action_dim:
             raise DeasError(f"action has {a.shape[0]} dims, {self.config.task} expects {self.action_dim}")
-        self.raw, _, _, _ = self.env.step(a)
+        self._observe = bool(observe)
+        try:
+            self.raw, _, _, _ = self.env.step(a)
+        finally:
+            self._observe = True
+        if not observe:
+            for cam in self.config.cameras:
+                self.raw.pop(f"{cam}_image", None)
         self.steps += 1
         success = self.success()
         done = success or self.steps >= self.time_limit
@@ -247,7 +280,8 @@ def _image(raw: dict[str, np.ndarray], cam: str) -> np.ndarray:
 
 
 def lerobot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task: str = "") -> dict[str, Any]:
-    """Map a robosuite observation dict to LeRobot keys (see the module docstring)."""
+    """Map a robosuite observation dict to LeRobot keys (see the module docstring); a camera whose
+    image ``raw`` lacks (a step stepped with ``observe=False``) is left out."""
     if "object-state" not in raw:
         raise DeasError(
             "robosuite observation has no 'object-state': create the env with use_object_obs=True"
@@ -258,7 +292,8 @@ def lerobot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task:
         TASK_KEY: task,
     }
     for cam in cameras:
-        obs[IMAGE_PREFIX + cam] = _image(raw, cam)
+        if f"{cam}_image" in raw:
+            obs[IMAGE_PREFIX + cam] = _image(raw, cam)
     return obs
 
 
@@ -270,7 +305,8 @@ def groot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task: s
     }
     out["state.object"] = np.asarray(raw["object-state"], dtype=np.float32).reshape(1, -1)
     for cam in cameras:
-        out[f"video.{cam}"] = _image(raw, cam)[None]
+        if f"{cam}_image" in raw:
+            out[f"video.{cam}"] = _image(raw, cam)[None]
     out["annotation.human.action.task_description"] = [task]
     return out
 
@@ -330,7 +366,9 @@ def run_episode(env: RobosuiteEnv, chunk_fn: ChunkFn, seed: int, record: bool = 
     policy is asked again when they run out. Stops at success or at the time limit.
 
     ``chunk_fn`` may carry per-episode state; it may return ``(K, A)`` with any ``K >= 1`` (the
-    sampler's ``execute_steps``). When ``record`` is false only actions and outcomes are kept.
+    sampler's ``execute_steps``). When ``record`` is false only actions and outcomes are kept, and
+    the cameras render only on the last step of each chunk, the one whose observation
+    ``chunk_fn`` reads next (``env.step(action, observe=False)`` on the others).
     """
     obs = env.reset(seed)
     frames: list[dict[str, Any]] = []
@@ -349,10 +387,10 @@ def run_episode(env: RobosuiteEnv, chunk_fn: ChunkFn, seed: int, record: bool = 
                 f"policy returned actions of shape {tuple(chunk.shape)}, expected (K, {env.action_dim})"
             )
         info.append({"step": env.steps, "len": int(chunk.shape[0])})
-        for a in chunk:
+        for i, a in enumerate(chunk):
             if record:
                 frames.append(obs)
-            obs, r, success, done = env.step(a)
+            obs, r, success, done = env.step(a, observe=record or i == len(chunk) - 1)
             actions.append(a)
             rewards.append(r)
             successes.append(success)

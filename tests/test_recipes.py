@@ -76,6 +76,45 @@ def test_model_is_built_under_a_fixed_seed(lift: RobosuiteEnv) -> None:
     np.testing.assert_array_equal(np.random.get_state()[1], state)  # the caller's global RNG is left alone
 
 
+def test_unrecorded_episodes_render_cameras_only_where_the_policy_looks() -> None:
+    """Evaluation (``record=False``) renders on the last step of each chunk only; the policy sees
+    the very images an episode rendering every step shows it, and acts the same."""
+    env = RobosuiteEnv(EnvConfig(task="Lift", cameras=("agentview",), camera_size=32, max_steps=30))
+    renders = {"n": 0}
+    render = env.env.sim.render
+
+    def counting(*args, **kwargs):  # a spy on the real MuJoCo render
+        renders["n"] += 1
+        return render(*args, **kwargs)
+
+    env.env.sim.render = counting
+    policy = ScriptedPolicy("Lift", seed=3)
+    seen: dict[bool, list[np.ndarray]] = {True: [], False: []}
+    runs, counts = {}, {}
+    for record in (True, False):
+
+        def chunk_fn(obs, record=record):
+            seen[record].append(obs["observation.images.agentview"].copy())
+            return policy(obs, 1)[0][:6]  # chunks of 6: 30 steps are 5 decisions
+
+        policy.reseed(3)
+        renders["n"] = 0
+        runs[record] = run_episode(env, chunk_fn, seed=11, record=record)
+        counts[record] = renders["n"]
+    assert len(runs[True]) == len(runs[False]) == 30
+    np.testing.assert_array_equal(runs[True].actions, runs[False].actions)
+    assert len(seen[True]) == len(seen[False]) == 5
+    for a, b in zip(seen[True], seen[False], strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert len({a.tobytes() for a in seen[False]}) == 5  # the arm moves: every decision's image differs
+    assert counts[True] == 31 and counts[False] == 1 + 5  # reset + every step / reset + a chunk's last steps
+    obs, *_ = env.step(np.zeros(7), observe=False)
+    assert "observation.images.agentview" not in obs and STATE_KEY in obs
+    assert "video.agentview" not in env.groot_obs()
+    assert "observation.images.agentview" in env.step(np.zeros(7))[0]
+    env.close()
+
+
 def test_observation_mapping(lift: RobosuiteEnv) -> None:
     obs = lift.reset(0)
     raw = lift.raw
