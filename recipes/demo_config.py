@@ -153,7 +153,9 @@ class DemoConfig(ExecutorOptions):
         None, help="camera image size in pixels (>= 32) of --observation pixels (quick 64, full 84)"
     )
     bc_batch_size: int | None = option(None, help="diffusion BC batch size (64; quick pixels 32)")
-    threads: int = option(1, help="torch CPU threads per process")
+    threads: int = option(
+        1, help="torch CPU threads per process (a local worker pool's processes get at most CPUs / --workers each)"
+    )
     workers: int = option(2, help="collection and evaluation processes (or Ray actors with --executor ray)")
     seed: int = option(0, help="training seed")
     eval_split: str = option(

@@ -42,6 +42,7 @@ module does not import ray.
 
 from __future__ import annotations
 
+import os
 import socket
 import sys
 import time
@@ -110,6 +111,15 @@ class Workbench:
 
 
 _WORKER: dict[str, Any] = {}
+
+
+def pool_threads(threads: int, workers: int, cpus: int | None = None) -> int:
+    """Torch threads for each of ``workers`` local pool processes: ``threads``, but no more than the
+    ``cpus`` (default: this process's CPUs) shared out, so that a pool never oversubscribes the cores
+    (``--threads 2`` with 2 workers on 2 cores made a pixel evaluation about 3x slower)."""
+    if cpus is None:
+        cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    return max(1, min(int(threads), int(cpus) // max(1, int(workers))))
 
 
 def _init(build: Callable[[Any], Any], arg: Any, threads: int) -> None:
@@ -359,7 +369,10 @@ def evaluate_all(
         from multiprocessing import get_context
 
         with ProcessPoolExecutor(
-            workers, mp_context=get_context("spawn"), initializer=_init, initargs=(build, arg, threads)
+            workers,
+            mp_context=get_context("spawn"),
+            initializer=_init,
+            initargs=(build, arg, pool_threads(threads, workers)),
         ) as pool:
             for job, out in zip(jobs, pool.map(_run, jobs), strict=True):
                 outs.append(out)
@@ -422,7 +435,7 @@ def episode_source(
             workers,
             mp_context=get_context("spawn"),
             initializer=_init,
-            initargs=(_collector, (make_env, policy), threads),
+            initargs=(_collector, (make_env, policy), pool_threads(threads, workers)),
         ) as pool:
             futures = [pool.submit(_run_episodes, b) for b in blocks_of(seeds)]
             try:

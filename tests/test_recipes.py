@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import pickle
 from pathlib import Path
 
@@ -74,6 +75,15 @@ def test_model_is_built_under_a_fixed_seed(lift: RobosuiteEnv) -> None:
     state = np.random.get_state()[1].copy()
     RobosuiteEnv(EnvConfig(task="Lift", max_steps=40))
     np.testing.assert_array_equal(np.random.get_state()[1], state)  # the caller's global RNG is left alone
+
+
+def test_pool_threads_never_oversubscribe_the_cores() -> None:
+    from deas_vla.recipes.parallel import pool_threads
+
+    assert pool_threads(2, 2, cpus=2) == 1  # --threads 2 --workers 2 on 2 cores: 1 each
+    assert pool_threads(4, 2, cpus=16) == 4 and pool_threads(8, 2, cpus=16) == 8
+    assert pool_threads(8, 3, cpus=16) == 5 and pool_threads(1, 8, cpus=2) == 1
+    assert 1 <= pool_threads(64, 1) <= (os.cpu_count() or 1)
 
 
 def test_unrecorded_episodes_render_cameras_only_where_the_policy_looks() -> None:
