@@ -80,14 +80,22 @@ FULL: dict[str, Any] = {
 #: rollouts and 150 evaluation episodes (chosen on dev seeds: with 100 rollouts and 40 episodes the
 #: table could not carry its claim); quick diffusion: 300 rollouts of a base cloned from 100 BC
 #: rollouts (on dev seeds, 100 rollouts gave a critic below chance, held-out AUROC 0.14, and no gain;
-#: 300 gave AUROC 0.66 and best-of-N over the base 70.0% vs 25.0%); pixels: one BC step at 64 px,
-#: batch 32, took ~1.5 s on one CPU thread (ResNet-18 forward + backward 0.7 s, the rest of the
-#: policy 0.4 s, decoding 32 video frames 0.45 s, which finetune's frame cache now does once per
-#: frame), so 1500 steps are ~30-40 min
+#: 300 gave AUROC 0.66 and best-of-N over the base 70.0% vs 25.0%); quick pixels: the diffusion
+#: quick run's data (100 BC rollouts, 300 rollouts) at 64 px, batch 32, 4000 BC steps (0.48 s a step
+#: on two threads with finetune's frame cache), 150 evaluation episodes (with 40 BC rollouts and 1500
+#: steps the base succeeded in 0 of 15 rollouts; over 40 evaluation episodes deas-base's +15.0 points
+#: had p 0.109, over 150 its +24.0 had p < 0.001)
 QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {"episodes": 200, "eval_episodes": 150},
     "diffusion": {"episodes": 300, "bc_episodes": 100},
-    "pixels": {"episodes": 60, "eval_episodes": 30, "bc_steps": 1500, "camera_size": 64, "bc_batch_size": 32},
+    "pixels": {
+        "episodes": 300,
+        "eval_episodes": 150,
+        "bc_episodes": 100,
+        "bc_steps": 4000,
+        "camera_size": 64,
+        "bc_batch_size": 32,
+    },
 }
 FULL_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {},
@@ -123,15 +131,15 @@ class DemoConfig(ExecutorOptions):
         "(successful guided rollouts)",
     )
     episodes: int | None = option(
-        None, help="rollouts for the critic (quick: scripted 200, diffusion 300, pixels 60; full 300)"
+        None, help="rollouts for the critic (quick: scripted 200, diffusion and pixels 300; full 300)"
     )
     eval_episodes: int | None = option(
-        None, help="evaluation episodes per method (quick: scripted 150, diffusion 40, pixels 30; full 150)"
+        None, help="evaluation episodes per method (quick: scripted 150, diffusion 40, pixels 150; full 150)"
     )
     bc_episodes: int | None = option(
-        None, help="scripted rollouts for diffusion BC (quick: diffusion 100, pixels 40; full 150)"
+        None, help="scripted rollouts for diffusion BC (quick: 100; full 150)"
     )
-    bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, full 4000)")
+    bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, quick pixels 4000, full 4000; full pixels 6000)")
     finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick and full 2000)")
     finetune_lr: float = option(3e-4, help="fine-tuning learning rate (the base trains at 1e-3)")
     critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000)")
