@@ -153,6 +153,7 @@ class RobosuiteEnv:
         self.raw: dict[str, np.ndarray] = {}
         self.steps = 0
         self._observe = True  # whether the cameras render on the current env step
+        self._observed = True  # whether they rendered on the last one (``raw`` holds their images)
         if cams:
             self._defer_renders()
 
@@ -192,7 +193,7 @@ class RobosuiteEnv:
         """Start an episode whose scene is fixed by ``seed``; returns the LeRobot observation."""
         np.random.seed(int(seed) % (2**32))
         self.raw = self.env.reset()
-        self.steps = 0
+        self.steps, self._observed = 0, True
         return self.lerobot_obs()
 
     def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any], float, bool, bool]:
@@ -210,7 +211,8 @@ class RobosuiteEnv:
             self.raw, _, _, _ = self.env.step(a)
         finally:
             self._observe = True
-        if not observe:
+        self._observed = bool(observe)
+        if not observe:  # the sensors returned black frames: keep them out of ``raw``
             for cam in self.config.cameras:
                 self.raw.pop(f"{cam}_image", None)
         self.steps += 1
@@ -221,12 +223,17 @@ class RobosuiteEnv:
     def success(self) -> bool:
         return bool(self.env._check_success())
 
+    @property
+    def _cameras(self) -> tuple[str, ...]:
+        """The cameras whose images the current ``raw`` holds (none after an unobserved step)."""
+        return tuple(self.config.cameras) if self._observed else ()
+
     def lerobot_obs(self) -> dict[str, Any]:
         """The current observation under LeRobot keys (unbatched numpy arrays) plus ``task``."""
-        return lerobot_obs(self.raw, self.config.cameras, self.task)
+        return lerobot_obs(self.raw, self._cameras, self.task)
 
     def groot_obs(self) -> dict[str, Any]:
-        return groot_obs(self.raw, self.config.cameras, self.task)
+        return groot_obs(self.raw, self._cameras, self.task)
 
     def features(self) -> dict[str, dict]:
         """LeRobot dataset features of what :func:`run_episode` records for this task."""
@@ -256,7 +263,7 @@ class RobosuiteEnv:
         self.env.sim.set_state_from_flattened(state)
         self.env.sim.forward()
         self.raw = self.env._get_observations(force_update=True)
-        self.steps = steps
+        self.steps, self._observed = steps, True
         return self.lerobot_obs()
 
     def close(self) -> None:
@@ -280,8 +287,7 @@ def _image(raw: dict[str, np.ndarray], cam: str) -> np.ndarray:
 
 
 def lerobot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task: str = "") -> dict[str, Any]:
-    """Map a robosuite observation dict to LeRobot keys (see the module docstring); a camera whose
-    image ``raw`` lacks (a step stepped with ``observe=False``) is left out."""
+    """Map a robosuite observation dict to LeRobot keys (see the module docstring)."""
     if "object-state" not in raw:
         raise DeasError(
             "robosuite observation has no 'object-state': create the env with use_object_obs=True"
@@ -292,8 +298,7 @@ def lerobot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task:
         TASK_KEY: task,
     }
     for cam in cameras:
-        if f"{cam}_image" in raw:
-            obs[IMAGE_PREFIX + cam] = _image(raw, cam)
+        obs[IMAGE_PREFIX + cam] = _image(raw, cam)
     return obs
 
 
@@ -305,8 +310,7 @@ def groot_obs(raw: dict[str, np.ndarray], cameras: tuple[str, ...] = (), task: s
     }
     out["state.object"] = np.asarray(raw["object-state"], dtype=np.float32).reshape(1, -1)
     for cam in cameras:
-        if f"{cam}_image" in raw:
-            out[f"video.{cam}"] = _image(raw, cam)[None]
+        out[f"video.{cam}"] = _image(raw, cam)[None]
     out["annotation.human.action.task_description"] = [task]
     return out
 
