@@ -152,8 +152,7 @@ class RobosuiteEnv:
         self.action_high = np.asarray(high, dtype=np.float32)
         self.raw: dict[str, np.ndarray] = {}
         self.steps = 0
-        self._observe = True  # whether the cameras render on the current env step
-        self._observed = True  # whether they rendered on the last one (``raw`` holds their images)
+        self._observe = True  # cameras render on this step (and ``raw`` holds their images)
         if cams:
             self._defer_renders()
 
@@ -192,8 +191,9 @@ class RobosuiteEnv:
     def reset(self, seed: int) -> dict[str, Any]:
         """Start an episode whose scene is fixed by ``seed``; returns the LeRobot observation."""
         np.random.seed(int(seed) % (2**32))
+        self._observe = True
         self.raw = self.env.reset()
-        self.steps, self._observed = 0, True
+        self.steps = 0
         return self.lerobot_obs()
 
     def step(self, action: np.ndarray, observe: bool = True) -> tuple[dict[str, Any], float, bool, bool]:
@@ -207,11 +207,7 @@ class RobosuiteEnv:
         if a.shape[0] != self.action_dim:
             raise DeasError(f"action has {a.shape[0]} dims, {self.config.task} expects {self.action_dim}")
         self._observe = bool(observe)
-        try:
-            self.raw, _, _, _ = self.env.step(a)
-        finally:
-            self._observe = True
-        self._observed = bool(observe)
+        self.raw, _, _, _ = self.env.step(a)
         if not observe:  # the sensors returned black frames: keep them out of ``raw``
             for cam in self.config.cameras:
                 self.raw.pop(f"{cam}_image", None)
@@ -226,7 +222,7 @@ class RobosuiteEnv:
     @property
     def _cameras(self) -> tuple[str, ...]:
         """The cameras whose images the current ``raw`` holds (none after an unobserved step)."""
-        return tuple(self.config.cameras) if self._observed else ()
+        return tuple(self.config.cameras) if self._observe else ()
 
     def lerobot_obs(self) -> dict[str, Any]:
         """The current observation under LeRobot keys (unbatched numpy arrays) plus ``task``."""
@@ -262,8 +258,9 @@ class RobosuiteEnv:
     def set_state(self, state: np.ndarray, steps: int) -> dict[str, Any]:
         self.env.sim.set_state_from_flattened(state)
         self.env.sim.forward()
+        self._observe = True
         self.raw = self.env._get_observations(force_update=True)
-        self.steps, self._observed = steps, True
+        self.steps = steps
         return self.lerobot_obs()
 
     def close(self) -> None:
