@@ -97,9 +97,12 @@ QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
         "bc_batch_size": 32,
     },
 }
+#: Full diffusion: 1000 critic steps, chosen on dev seeds 3000000..3000149 (``--eval-split dev``):
+#: over the same 300 rollouts and bc-all actor, deas 66.0% with 1000 critic steps against 46.0% with
+#: 3000 (p < 0.001); at 3000 the DEAS critic ranked held-out episodes below chance (AUROC 0.434).
 FULL_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {},
-    "diffusion": {},
+    "diffusion": {"critic_steps": 1000},
     "pixels": {"bc_steps": 6000, "camera_size": 84, "bc_batch_size": 64},
 }
 
@@ -142,7 +145,7 @@ class DemoConfig(ExecutorOptions):
     bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, quick pixels 4000, full 4000; full pixels 6000)")
     finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick and full 2000)")
     finetune_lr: float = option(3e-4, help="fine-tuning learning rate (the base trains at 1e-3)")
-    critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000)")
+    critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000, full diffusion 1000)")
     critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")
     critic_depth: int | None = option(None, help="critic MLP depth (quick and full 3)")
     batch_size: int = option(256, help="critic batch size")
