@@ -10,7 +10,7 @@
 - :mod:`~deas_vla.recipes.parallel`: collection and evaluation in local processes or on Ray.
 - ``deas-vla demo``: :mod:`~deas_vla.recipes.demo` (the stages in order and the report),
   :mod:`~deas_vla.recipes.demo_config`, :mod:`~deas_vla.recipes.demo_stages`,
-  :mod:`~deas_vla.recipes.workbench`, :mod:`~deas_vla.recipes.rounds`,
+  :mod:`~deas_vla.recipes.workbench`, :mod:`~deas_vla.recipes.eval_cache`, :mod:`~deas_vla.recipes.rounds`,
   :mod:`~deas_vla.recipes.diffusion` and :mod:`~deas_vla.recipes.qc`.
 - ``deas-vla robocasa`` (RoboCasa Kitchen, the paper's benchmark): :mod:`~deas_vla.recipes.robocasa`
   (subcommands), :mod:`~deas_vla.recipes.robocasa_protocol`, :mod:`~deas_vla.recipes.robocasa_views`,

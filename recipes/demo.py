@@ -21,7 +21,9 @@ on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`d
 
 Every stage writes into ``<output>/<task>-<policy>[-pixels][-quick]/`` and is skipped (or resumed)
 when a rerun finds it done (:mod:`deas_vla.recipes.stages`), so an interrupted demo picks up where
-it stopped. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
+it stopped; each method's evaluation is kept in ``evaluations/`` keyed by the weights it ran
+(:mod:`deas_vla.recipes.eval_cache`), so a rerun evaluates only the methods whose policy or critic
+changed or that are new. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
 (:func:`deas_vla.recipes.robosuite_env.seeds`). Collection and evaluation run in ``--workers``
 processes or Ray actors (:mod:`deas_vla.recipes.parallel`).
 
@@ -66,7 +68,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     import torch
 
-    from deas_vla.recipes.parallel import evaluate_all
+    from deas_vla.recipes.eval_cache import CACHE_DIR, evaluate_cached
     from deas_vla.recipes.report import format_table, write_report
     from deas_vla.recipes.stages import StageTimer, prepare_stages
 
@@ -130,18 +132,19 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     eval_seeds = seeds(cfg.eval_split, cfg.eval_episodes, cfg.task)
     t0 = time.perf_counter()
-    results, traces, trace_success = evaluate_all(
+    results, traces, trace_success, reused = evaluate_cached(
+        run / CACHE_DIR,
         build_workbench,
         bench_spec(cfg),
-        methods,
         eval_seeds,
-        cfg.n,
         workers=cfg.workers,
         threads=cfg.threads,
         progress=cfg.progress,
         executor=cfg,
     )
-    timer.done("evaluate", t0)
+    if reused and len(reused) < len(methods):
+        timer.say(f"[demo] evaluate: {', '.join(reused)} reused from {run / CACHE_DIR}")
+    timer.done("evaluate", t0, reused=len(reused) == len(methods))
 
     rounds_out: dict[str, Any] = {}
     if cfg.rounds > 1:

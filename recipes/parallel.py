@@ -46,7 +46,7 @@ import os
 import socket
 import sys
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -332,11 +332,13 @@ def evaluate_all(
     progress: bool = True,
     reference: str = "base",
     executor: ExecutorOptions | None = None,
+    on_method: Callable[[MethodResult, list[np.ndarray], list[bool]], Any] | None = None,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool]]:
     """Every method on ``seeds`` in ``workers`` processes (local executor, 1: in this one) or Ray
     actors (``executor.executor == "ray"``). Returns the results in ``methods`` order, the V traces
     along the reference method's episodes and their outcomes; identical for every executor and
-    worker count."""
+    worker count. ``on_method(result, traces, trace_success)`` is called as soon as all of one
+    method's seeds are done (the traces are empty but for the reference), e.g. to keep it."""
     from tqdm.auto import tqdm
 
     seeds = [int(s) for s in seeds]
@@ -352,18 +354,37 @@ def evaluate_all(
         disable=not progress,
         leave=False,
     )
-    outs: list[dict[str, Any]] = []
+    by_name = {m.name: m for m in methods}
+    left = Counter(job[0] for job in jobs)
+    outs: dict[int, dict[str, Any]] = {}
+    for j, out in _job_outputs(build, arg, jobs, workers, threads, executor):
+        outs[j] = out
+        bar.update(len(jobs[j][1]))
+        name = jobs[j][0]
+        left[name] -= 1
+        if on_method is not None and left[name] == 0:
+            mine = [outs[i] for i in range(len(jobs)) if jobs[i][0] == name]
+            done, traces, trace_success = merge_results([by_name[name]], seeds, n, mine, reference)
+            on_method(done[0], traces, trace_success)
+    bar.close()
+    return merge_results(methods, seeds, n, [outs[j] for j in range(len(jobs))], reference)
+
+
+def _job_outputs(
+    build: Callable[[Any], Workbench],
+    arg: Any,
+    jobs: Sequence[tuple[str, tuple[int, ...], bool]],
+    workers: int,
+    threads: int,
+    executor: ExecutorOptions | None,
+) -> Iterator[tuple[int, dict[str, Any]]]:
+    """``(j, record of jobs[j])`` as the jobs finish (in job order, but for Ray)."""
     if executor is not None and executor.executor == "ray":
-        by_job: dict[int, dict[str, Any]] = {}
-        for j, out in ray_imap(executor, build, arg, _run, jobs, workers, threads, describe=_describe):
-            by_job[j] = out
-            bar.update(len(jobs[j][1]))
-        outs = [by_job[j] for j in range(len(jobs))]
+        yield from ray_imap(executor, build, arg, _run, jobs, workers, threads, describe=_describe)
     elif workers == 1:
         _init(build, arg, threads)
-        for job in jobs:
-            outs.append(_run(job))
-            bar.update(len(job[1]))
+        for j, job in enumerate(jobs):
+            yield j, _run(job)
     else:
         from concurrent.futures import ProcessPoolExecutor
         from multiprocessing import get_context
@@ -374,11 +395,7 @@ def evaluate_all(
             initializer=_init,
             initargs=(build, arg, pool_threads(threads, workers)),
         ) as pool:
-            for job, out in zip(jobs, pool.map(_run, jobs), strict=True):
-                outs.append(out)
-                bar.update(len(job[1]))
-    bar.close()
-    return merge_results(methods, seeds, n, outs, reference)
+            yield from enumerate(pool.map(_run, jobs))
 
 
 def merge_results(

@@ -16,14 +16,14 @@ evaluation seeds), and evaluated alone and guided by the round's DEAS critic. Ro
    evaluation seeds as round 1 (paired with round 1's ``base``).
 
 Every step is a stage of the round's folder (:mod:`deas_vla.recipes.stages`): a rerun reuses what
-is finished, so an interrupted round resumes from its last finished stage; the evaluation of a
-round is kept in ``eval.json``. Writes ``rounds_success.png`` (success per round, both curves,
+is finished, so an interrupted round resumes from its last finished stage. Evaluations go through
+the run's evaluation cache (:mod:`deas_vla.recipes.eval_cache`): round 1's policy alone and guided
+repeats round 1's own rows when that policy is ``base``, and is not run again. Writes ``rounds_success.png`` (success per round, both curves,
 95% Wilson intervals) and ``rounds.json``.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from collections.abc import Sequence
@@ -38,40 +38,23 @@ ONE_X = ("base", "filtered-bc", "bc-all", "awr")
 ROUND_METHODS = ("finetuned", "finetuned-deas")
 
 
-def _save_results(path: Path, results: Sequence[MethodResult]) -> None:
-    path.write_text(json.dumps([dataclasses.asdict(r) for r in results], indent=2))
-
-
-def _load_results(path: Path) -> list[MethodResult] | None:
-    if not path.is_file():
-        return None
-    return [MethodResult(**r) for r in json.loads(path.read_text())]
-
-
-def _evaluate(cfg: Any, spec: Any, names: Sequence[str], eval_seeds: Sequence[int], cache: Path) -> list:
-    from deas_vla.recipes.evaluate import select_methods
-    from deas_vla.recipes.parallel import evaluate_all
+def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[MethodResult], bool]:
+    """``spec.methods`` on ``eval_seeds`` through the run's evaluation cache; whether all were reused."""
+    from deas_vla.recipes.eval_cache import CACHE_DIR, evaluate_cached
     from deas_vla.recipes.workbench import build_workbench
 
-    done = _load_results(cache)
-    if done is not None and [r.name for r in done] == list(names) and done[0].seeds == list(eval_seeds):
-        return done
-    methods = select_methods(names, reference=names[0])
-    results, _, _ = evaluate_all(
+    results, _, _, reused = evaluate_cached(
+        cfg.run_dir / CACHE_DIR,
         build_workbench,
         spec,
-        methods,
         eval_seeds,
-        cfg.n,
+        reference=spec.methods[0],
         workers=cfg.workers,
         threads=cfg.threads,
         progress=cfg.progress,
-        reference=names[0],
         executor=cfg,
     )
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    _save_results(cache, results)
-    return results
+    return results, len(reused) == len(results)
 
 
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
@@ -81,10 +64,8 @@ def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
 
     names = [n for n in ONE_X if n in cfg.methods]
     t0 = time.perf_counter()
-    cache = cfg.run_dir / "round_1" / "selection" / "results.json"
-    reused = cache.is_file()
     dev = seeds("dev", cfg.eval_episodes, cfg.task)
-    results = _evaluate(cfg, bench_spec(cfg, tuple(names), trace=False), names, dev, cache)
+    results, reused = _evaluate(cfg, bench_spec(cfg, tuple(names), trace=False), dev)
     timer.done("round 1: choose the best 1x policy on dev seeds", t0, reused=reused)
     best = max(results, key=lambda r: (r.k, -names.index(r.name)))
     return best.name, results
@@ -114,8 +95,7 @@ def run_rounds(
         "eval_episodes": cfg.eval_episodes,
         "eval_split": cfg.eval_split,
     }
-    stage_names = ["selection", "rollouts", "rollouts_success", "all_rollouts", "critic_h16", "scores"]
-    stage_names += ["policy", "eval"]
+    stage_names = ["rollouts", "rollouts_success", "all_rollouts", "critic_h16", "scores", "policy"]
     prepare_stages(run / "round_1", {name: {**chain, "round": 1} for name in stage_names})
     first, selection = choose_first_policy(cfg, timer)
     chain["first"] = first
@@ -181,8 +161,6 @@ def run_rounds(
             policy_dir, critic_dir = out, new_critic
         # 4. evaluate alone and guided (paired with round 1's base on the same seeds)
         t0 = time.perf_counter()
-        cache = rdir / "eval" / "results.json"
-        reused = cache.is_file()
         spec = bench_spec(
             cfg,
             ROUND_METHODS,
@@ -190,7 +168,7 @@ def run_rounds(
             critics={"deas": str(critic_dir)},
             trace=False,
         )
-        results = _evaluate(cfg, spec, ROUND_METHODS, eval_seeds, cache)
+        results, reused = _evaluate(cfg, spec, eval_seeds)
         timer.done(f"round {k}: evaluate", t0, reused=reused)
         info["results"] = [base, *results]
         rounds.append(info)

@@ -88,6 +88,11 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     assert rounds["first_policy"] in ("base", "filtered-bc", "bc-all", "awr")
     assert [r["round"] for r in rounds["rounds"]] == [1, 2]
     assert [r["method"] for r in rounds["rounds"][1]["results"]] == ["base", "finetuned", "finetuned-deas"]
+    # one evaluation cache entry per evaluation: 9 methods, 4 policies on dev seeds (to choose round
+    # 1's), round 2 alone and guided; round 1 alone repeats its policy's row, and guided repeats
+    # deas-base when that policy is base
+    entries = [json.loads(p.read_text())["method"] for p in (run / "evaluations").glob("*.json")]
+    assert len(entries) == 9 + 4 + (rounds["first_policy"] != "base") + 2
     r2 = run / "round_2"
     assert load_rollouts(r2 / "rollouts").num_episodes == 3
     assert load_rollouts(r2 / "all_rollouts").num_episodes == 6
@@ -101,7 +106,6 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
         p: (r2 / p).stat().st_mtime_ns for p in ("rollouts/meta/info.json", "critic_h16/model.safetensors")
     }
     (r2 / "policy" / "train_info.json").unlink()
-    (r2 / "eval" / "results.json").unlink()
     base_stamp = (run / "policy_awr" / "model.safetensors").stat().st_mtime_ns
     again = run_demo(cfg)
     assert {p: (r2 / p).stat().st_mtime_ns for p in stamps} == stamps

@@ -117,7 +117,19 @@ def test_ray_table_equals_the_local_one_and_a_dead_worker_is_rerun(
     # the worker running bc-all's block with seed 903 dies: that block is rerun on a new worker
     capsys.readouterr()
     arg = {"die_at": 903, "marker": str(tmp_path / "died")}
-    again = evaluate_all(build_bench, arg, methods, SEEDS, n=1, workers=2, progress=False, executor=RAY)[0]
+    finished = []  # each method once, complete, as soon as its last block is back
+    again = evaluate_all(
+        build_bench,
+        arg,
+        methods,
+        SEEDS,
+        n=1,
+        workers=2,
+        progress=False,
+        executor=RAY,
+        on_method=lambda r, traces, ok: finished.append(r),
+    )[0]
+    assert sorted(_table(finished)) == sorted(_table(local_results))
     err = capsys.readouterr().err
     assert (tmp_path / "died").exists()
     assert "ray: the worker running bc-all seed" in err and "rerunning those seeds on a new worker" in err

@@ -401,9 +401,23 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     assert json.loads((run / "critic_h16" / "train_config.json").read_text())["expectile"] == 0.9
     cfg.expectile = 0.7  # the DEAS and H=1 critics use it, the QC critic does not
     qc_stamp = (run / "critic_qc" / "model.safetensors").stat().st_mtime_ns
+    cache = run / "evaluations"
+    before = {p.name: p.stat().st_mtime_ns for p in cache.glob("*.json")}
+    assert len(before) == 5
     run_demo(cfg)
     assert (run / "critic_qc" / "model.safetensors").stat().st_mtime_ns == qc_stamp
+    # evaluated again: what the new critics guide, and the base policy for V traces by the new DEAS
+    # critic; the QC method (its critic unchanged) comes from the evaluation cache
+    redone = [
+        json.loads(p.read_text())["method"]
+        for p in cache.glob("*.json")
+        if before.get(p.name) != p.stat().st_mtime_ns
+    ]
+    assert sorted(redone) == ["base", "deas", "deas-softmax", "iql-h1"]
+    assert json.loads((run / "results.json").read_text())["per_episode"]["qc"] == rec["per_episode"]["qc"]
     cfg.critic_steps, cfg.workers = 5, 2
+    for p in cache.glob("*.json"):
+        p.unlink()  # evaluate everything again, now in two processes
     run_demo(cfg)
     assert (run / "rollouts" / "meta" / "info.json").stat().st_mtime == stamp
     for name in ("critic_h16", "critic_h1"):

@@ -1,0 +1,153 @@
+"""The demo's evaluation cache on real robosuite episodes: entries keyed by the weights a method
+runs (not its name), reused by a rerun, redone when a critic's weights change or V traces are
+missing, kept per method when an evaluation stops half way, and a damaged entry is an error."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("robosuite")
+
+from deas_vla import Critic, CriticConfig  # noqa: E402
+from deas_vla.errors import DeasError  # noqa: E402
+from deas_vla.recipes.eval_cache import EvalCache, evaluate_cached, folder_fingerprint  # noqa: E402
+from deas_vla.recipes.evaluate import METHODS  # noqa: E402
+from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig  # noqa: E402
+from deas_vla.recipes.workbench import BenchSpec, build_workbench  # noqa: E402
+
+pytestmark = pytest.mark.sim
+SEEDS = [2000000, 2000001, 2000002]
+
+
+def _critic(folder: Path, seed: int) -> str:
+    import torch
+
+    torch.manual_seed(seed)
+    Critic(
+        CriticConfig(
+            embedding_dim=10,
+            state_dim=9,
+            action_dim=7,
+            q_hidden=(16,),
+            v_hidden=(16,),
+            embedding_fingerprint={"source": "column", "key": ENV_STATE_KEY, "dim": 10},
+        )
+    ).save_pretrained(folder)
+    return str(folder)
+
+
+def _spec(critic: str, methods=("base", "deas-base"), trace: bool = True, **policies: str) -> BenchSpec:
+    return BenchSpec(
+        env=EnvConfig(task="Lift", max_steps=24),
+        task="Lift",
+        seed=0,
+        policies={"base": "scripted", **policies},
+        critics={"deas": critic},
+        methods=methods,
+        n=3,
+        temperature=1.0,
+        trace=trace,
+    )
+
+
+def _outcomes(results) -> list[tuple[str, list[bool], list[int]]]:
+    return [(r.name, r.successes, r.lengths) for r in results]
+
+
+def test_reuse_by_content_not_name_and_redo_on_new_weights(tmp_path: Path) -> None:
+    cache = tmp_path / "evaluations"
+    critic = _critic(tmp_path / "critic", 0)
+    results, traces, ok, reused = evaluate_cached(
+        cache, build_workbench, _spec(critic), SEEDS, progress=False
+    )
+    assert reused == [] and [r.name for r in results] == ["base", "deas-base"]
+    assert [r.cost for r in results] == [1, 3] and all(len(r.successes) == 3 for r in results)
+    assert len(traces) == 3 and ok == results[0].successes  # V along the base's episodes
+    entries = sorted(cache.glob("*.json"))
+    assert len(entries) == 2
+    stamps = {p: p.stat().st_mtime_ns for p in entries}
+
+    # a rerun runs nothing and gives the same table, traces included
+    again, traces2, ok2, reused = evaluate_cached(
+        cache, build_workbench, _spec(critic), SEEDS, progress=False
+    )
+    assert reused == ["base", "deas-base"] and _outcomes(again) == _outcomes(results)
+    assert [t.tolist() for t in traces2] == [t.tolist() for t in traces] and ok2 == ok
+    assert again[1].score_spread == results[1].score_spread
+    assert {p: p.stat().st_mtime_ns for p in entries} == stamps
+
+    # round 1 of --rounds: the same policy and critic under other names is the same evaluation
+    spec = _spec(critic, ("finetuned", "finetuned-deas"), trace=False, finetuned="scripted")
+    rounds, _, _, reused = evaluate_cached(
+        cache, build_workbench, spec, SEEDS, reference="finetuned", progress=False
+    )
+    assert reused == ["finetuned", "finetuned-deas"]
+    assert [(r.successes, r.lengths) for r in rounds] == [(r.successes, r.lengths) for r in results]
+    assert [r.label for r in rounds] == [METHODS["finetuned"].label, METHODS["finetuned-deas"].label]
+
+    # other critic weights: the guided method is evaluated again, the base policy is not
+    new = _critic(tmp_path / "critic2", 1)
+    assert folder_fingerprint(new) != folder_fingerprint(critic)
+    _, _, _, reused = evaluate_cached(cache, build_workbench, _spec(new, trace=False), SEEDS, progress=False)
+    assert reused == ["base"] and len(list(cache.glob("*.json"))) == 3
+    # V traced by the new critic: the base's episodes are run again (its traces were the old critic's)
+    assert EvalCache(cache, _spec(new)).get(METHODS["base"], SEEDS, new) is None
+    res, traces3, _, reused = evaluate_cached(cache, build_workbench, _spec(new), SEEDS, progress=False)
+    assert reused == ["deas-base"] and _outcomes(res[:1]) == _outcomes(results[:1])
+    assert len(traces3) == 3 and [t.tolist() for t in traces3] != [t.tolist() for t in traces]
+    assert EvalCache(cache, _spec(new)).get(METHODS["base"], SEEDS, new) is not None
+    # other seeds are another evaluation
+    assert EvalCache(cache, _spec(critic)).get(METHODS["base"], SEEDS[:2], None) is None
+
+
+class _Stops:
+    """A runner that stops the evaluation at its first decision, as Ctrl-C would."""
+
+    def reset(self, seed: int) -> None:
+        pass
+
+    def __call__(self, obs):
+        raise KeyboardInterrupt
+
+
+def test_an_interrupted_evaluation_keeps_the_methods_it_finished(tmp_path: Path) -> None:
+    cache = tmp_path / "evaluations"
+    critic = _critic(tmp_path / "critic", 0)
+
+    def breaks_guided(spec: BenchSpec):
+        bench = build_workbench(spec)
+        bench.runners["deas-base"] = _Stops()
+        return bench
+
+    with pytest.raises(KeyboardInterrupt):
+        evaluate_cached(cache, breaks_guided, _spec(critic), SEEDS, progress=False)
+    assert len(list(cache.glob("*.json"))) == 1  # base finished before the stop
+    _, _, _, reused = evaluate_cached(cache, build_workbench, _spec(critic), SEEDS, progress=False)
+    assert reused == ["base"]
+
+
+def test_a_damaged_entry_names_its_file(tmp_path: Path) -> None:
+    cache = tmp_path / "evaluations"
+    critic = _critic(tmp_path / "critic", 0)
+    spec = _spec(critic, ("base",), trace=False)
+    evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    (entry,) = cache.glob("*.json")
+    good = entry.read_text()
+    entry.write_text(good[: len(good) // 2])
+    with pytest.raises(DeasError, match=rf"{entry.name}: unreadable evaluation cache entry .*delete it"):
+        evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    record = json.loads(good)
+    record["key"]["seeds"] = SEEDS[:2]
+    entry.write_text(json.dumps(record))
+    with pytest.raises(DeasError, match=rf"{entry.name}: this evaluation cache entry is not the evaluation"):
+        evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    record = json.loads(good)
+    record["result"]["successes"] = record["result"]["successes"][:2]
+    entry.write_text(json.dumps(record))
+    with pytest.raises(DeasError, match="outcome count differs"):
+        evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    with pytest.raises(DeasError, match=r"nothing: no config.json and \*.safetensors"):
+        folder_fingerprint(tmp_path / "nothing")
