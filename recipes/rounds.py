@@ -17,9 +17,10 @@ evaluation seeds), and evaluated alone and guided by the round's DEAS critic. Ro
 
 Every step is a stage of the round's folder (:mod:`deas_vla.recipes.stages`): a rerun reuses what
 is finished, so an interrupted round resumes from its last finished stage. Evaluations go through
-the run's evaluation cache (:mod:`deas_vla.recipes.eval_cache`): round 1's policy alone and guided
-repeats round 1's own rows when that policy is ``base``, and is not run again. Writes ``rounds_success.png`` (success per round, both curves,
-95% Wilson intervals) and ``rounds.json``.
+the run's evaluation cache (:mod:`deas_vla.recipes.eval_cache`): round 1's policy alone is its own
+row of round 1's table, and guided it is ``deas-base`` when that policy is ``base``; neither is run
+again. Writes ``rounds_success.png`` (success per round, both curves, 95% Wilson intervals) and
+``rounds.json``.
 """
 
 from __future__ import annotations
