@@ -11,31 +11,19 @@ import pytest
 
 pytest.importorskip("robosuite")
 
-from deas_vla import Critic, CriticConfig  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes.eval_cache import EvalCache, evaluate_cached, folder_fingerprint  # noqa: E402
 from deas_vla.recipes.evaluate import METHODS  # noqa: E402
-from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig  # noqa: E402
+from deas_vla.recipes.robosuite_env import EnvConfig  # noqa: E402
 from deas_vla.recipes.workbench import BenchSpec, build_workbench  # noqa: E402
+from tests.fixtures.tiny_models import lift_critic  # noqa: E402
 
 pytestmark = pytest.mark.sim
 SEEDS = [2000000, 2000001, 2000002]
 
 
 def _critic(folder: Path, seed: int) -> str:
-    import torch
-
-    torch.manual_seed(seed)
-    Critic(
-        CriticConfig(
-            embedding_dim=10,
-            state_dim=9,
-            action_dim=7,
-            q_hidden=(16,),
-            v_hidden=(16,),
-            embedding_fingerprint={"source": "column", "key": ENV_STATE_KEY, "dim": 10},
-        )
-    ).save_pretrained(folder)
+    lift_critic(seed).save_pretrained(folder)
     return str(folder)
 
 

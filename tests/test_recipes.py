@@ -33,6 +33,7 @@ from deas_vla.recipes.robosuite_env import (  # noqa: E402
 )
 from deas_vla.recipes.scripted import ScriptedConfig, ScriptedPolicy  # noqa: E402
 from deas_vla.recipes.stats import MethodResult, comparisons, mcnemar_p, wilson_interval  # noqa: E402
+from tests.fixtures.tiny_models import lift_critic  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -428,7 +429,6 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
 
 
 def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv) -> None:
-    from deas_vla import Critic, CriticConfig
     from deas_vla.data.load import load_rollouts
     from deas_vla.recipes.diffusion import DiffusionChunkPolicy, train_policy, write_policy_config
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect, successful_episodes
@@ -467,16 +467,7 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     np.testing.assert_allclose(policy(obs, 4), a, atol=1e-5)  # reproducible from the episode seed
     assert policy.policy.config.horizon == 16 and policy.policy.config.n_obs_steps == 1
     # the sampler wraps the LeRobot policy itself (its own adapter) and drives an episode
-    critic = Critic(
-        CriticConfig(
-            embedding_dim=10,
-            state_dim=9,
-            action_dim=7,
-            q_hidden=(16,),
-            v_hidden=(16,),
-            embedding_fingerprint={"source": "column", "key": ENV_STATE_KEY, "dim": 10},
-        )
-    )
+    critic = lift_critic()
     sampler = ValueGuidedSampler(
         policy.policy, critic, n=3, preprocessor=policy.preprocessor, postprocessor=policy.postprocessor
     )
