@@ -29,7 +29,7 @@ import numpy as np
 
 import deas_vla
 from deas_vla.errors import DeasError
-from deas_vla.recipes.evaluate import ACTOR, Method, new_result, select_methods
+from deas_vla.recipes.evaluate import Method, new_result, policy_name, select_methods
 from deas_vla.recipes.stats import MethodResult
 
 CACHE_DIR = "evaluations"
@@ -74,11 +74,7 @@ class EvalCache:
     def key(self, method: Method, seeds: Sequence[int]) -> dict[str, Any]:
         """What decides ``method``'s outcomes on ``seeds`` under this spec (JSON-able)."""
         spec = self.spec
-        name = method.policy
-        if name == ACTOR and ACTOR not in spec.policies:
-            name = "base"  # as build_runner does: no fine-tuned actor, the RL methods run over the base
-        if name not in spec.policies:
-            raise DeasError(f"method {method.name} needs the policy {method.policy!r}, which was not built")
+        name = policy_name(method, spec.policies)
         key: dict[str, Any] = {
             "format": FORMAT,
             "deas_vla": deas_vla.__version__,

@@ -14,7 +14,7 @@ are paired (:mod:`deas_vla.recipes.stats`); :mod:`deas_vla.recipes.report` write
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -194,16 +194,22 @@ class MethodInputs:
     encoder_for: Callable[[Any], Any] = lambda critic: None
 
 
+def policy_name(method: Method, available: Collection[str]) -> str:
+    """The name, among ``available``, of the policy ``method`` runs: its own, or ``base`` for the
+    :data:`ACTOR` where a recipe fine-tunes no actor; a policy that is not there is named."""
+    name = method.policy
+    if name == ACTOR and ACTOR not in available:
+        name = "base"  # no fine-tuned actor in this recipe: the RL methods run over the base policy
+    if name not in available:
+        raise DeasError(f"method {method.name} needs the policy {method.policy!r}, which was not built")
+    return name
+
+
 def build_runner(method: Method, inputs: MethodInputs) -> Any:
     """The episode runner of ``method``; a policy or critic it needs but ``inputs`` lacks is named."""
     from deas_vla.recipes.runners import BaseRunner, FirstActionRunner, SamplerRunner
 
-    name = method.policy
-    if name == ACTOR and ACTOR not in inputs.policies:
-        name = "base"  # no fine-tuned actor in this recipe: the RL methods run over the base policy
-    if name not in inputs.policies:
-        raise DeasError(f"method {method.name} needs the policy {method.policy!r}, which was not built")
-    policy = inputs.policies[name]
+    policy = inputs.policies[policy_name(method, inputs.policies)]
     if method.selection == "none":
         return BaseRunner(policy.chunk, execute_steps=inputs.execute_steps)
     if method.critic not in inputs.critics:
