@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from deas_vla.metrics import auroc
-from deas_vla.recipes.stats import MethodResult, comparisons, format_p
+from deas_vla.recipes.stats import MethodResult, comparisons, detectable_difference, format_p
 
 
 def _label(r: MethodResult) -> str:
@@ -147,11 +147,13 @@ def write_report(
     elif (out / "value_traces.png").is_file():  # an earlier run's plot would not match this report
         (out / "value_traces.png").unlink()
     comp = comparisons(results)
+    detectable = detectable_vs_reference(results, comp)
     v_auroc = value_auroc_by_step(traces, trace_successes)
     record = {
         "meta": meta,
         "results": [r.summary() for r in results],
         "paired_vs_base": comp,
+        "detectable_vs_base": detectable,
         "value_auroc_by_step": v_auroc,
         "notes": list(notes),
         "per_episode": {
@@ -170,6 +172,17 @@ def write_report(
         "policy samples per decision.",
         "",
     ]
+    if detectable:
+        n = len(results[0].seeds)
+        parts = ", ".join(
+            f"{name} {100 * d:.1f}" if d is not None else f"{name} none" for name, d in detectable.items()
+        )
+        md += [
+            f"How large a difference {n} episodes can show: the smallest true difference from base (points) that "
+            f"the McNemar test finds at p < 0.05 in 80% of such evaluations, at each method's observed share of "
+            f"discordant episodes: {parts}. A smaller true difference usually reads as a tie.",
+            "",
+        ]
     if v_auroc:
         parts = ", ".join(f"t={t}: {a['auroc']:.3f} ({a['episodes']} episodes)" for t, a in v_auroc.items())
         md += [
@@ -185,6 +198,19 @@ def write_report(
     paths["report"] = out / "report.md"
     paths["results"] = out / "results.json"
     return paths
+
+
+def detectable_vs_reference(
+    results: Sequence[MethodResult], comp: dict[str, dict[str, float]]
+) -> dict[str, float | None]:
+    """Per compared method, :func:`~deas_vla.recipes.stats.detectable_difference` (80% power,
+    p < 0.05) over its episodes at its observed share of discordant episodes with the reference."""
+    n = {r.name: len(r.seeds) for r in results}
+    return {
+        name: detectable_difference(n[name], (c["only_reference"] + c["only_method"]) / n[name])
+        for name, c in comp.items()
+        if n[name]
+    }
 
 
 def value_auroc_by_step(

@@ -1,4 +1,4 @@
-"""Statistics of an evaluation: per-method outcomes, Wilson intervals and the paired McNemar test.
+"""Statistics of an evaluation: per-method outcomes, Wilson intervals, the paired McNemar test and its power.
 
 All methods of one evaluation run on the same seeds, so their outcomes are paired episode by
 episode; a difference from ``base`` is tested with the exact McNemar test, i.e. the two-sided
@@ -46,6 +46,54 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     k = min(only_a, only_b)
     tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
     return min(1.0, 2 * tail)
+
+
+def mcnemar_power(episodes: int, discordant_rate: float, difference: float, alpha: float = 0.05) -> float:
+    """The chance that :func:`mcnemar_exact` over ``episodes`` paired episodes gives p < ``alpha``
+    in favour of the better method, when the true success rates differ by ``difference`` (a
+    fraction) and a fraction ``discordant_rate`` of the pairs is discordant.
+
+    The discordant count is ``D ~ Binomial(episodes, discordant_rate)`` and, given ``D``, the better
+    method's share ``~ Binomial(D, 1/2 + difference / (2 discordant_rate))``; exact sums, no simulation.
+    """
+    d, diff = float(discordant_rate), abs(float(difference))
+    if episodes < 0 or not 0 <= d <= 1 or diff > d:
+        raise DeasError(
+            f"need episodes >= 0 and 0 <= difference <= discordant rate <= 1, got {episodes}, {difference}, {d}"
+        )
+    if episodes == 0 or d == 0:
+        return 0.0
+    q = 0.5 + diff / (2 * d)
+    log_fact = np.array([math.lgamma(k + 1) for k in range(episodes + 1)])
+
+    def log_binom(n: int, p: float) -> np.ndarray:  # log P(k) of Binomial(n, p), k = 0..n
+        k = np.arange(n + 1)
+        with np.errstate(divide="ignore", invalid="ignore"):  # 0 * log(0) counts as 0 where p is 0 or 1
+            hits = np.where(k > 0, k * np.log(p), 0.0)
+            misses = np.where(k < n, (n - k) * np.log1p(-p), 0.0)
+        return log_fact[n] - log_fact[: n + 1] - log_fact[n::-1] + hits + misses
+
+    counts = np.exp(log_binom(episodes, d))  # P(D = n)
+    power = 0.0
+    for n in range(1, episodes + 1):
+        small = np.flatnonzero(2 * np.cumsum(np.exp(log_binom(n, 0.5))) < alpha)  # min(a, b) = k: p < alpha
+        if len(small):  # the better method holds all but at most small[-1] of the n
+            power += counts[n] * np.exp(log_binom(n, q)[n - small[-1] :]).sum()
+    return float(min(1.0, power))
+
+
+def detectable_difference(
+    episodes: int, discordant_rate: float, power: float = 0.8, alpha: float = 0.05, step: float = 0.005
+) -> float | None:
+    """The smallest true difference in success rate (a fraction, on a grid of ``step``) that
+    :func:`mcnemar_exact` finds at p < ``alpha`` with probability >= ``power`` over ``episodes`` paired
+    episodes at this discordant rate; ``None`` when not even the largest possible one is."""
+    steps = int(round(discordant_rate / step))
+    for i in range(1, steps + 1):
+        diff = min(i * step, discordant_rate)
+        if mcnemar_power(episodes, discordant_rate, diff, alpha) >= power:
+            return diff
+    return None
 
 
 def discordant(a: Sequence[bool], b: Sequence[bool]) -> tuple[int, int]:

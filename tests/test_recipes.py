@@ -335,6 +335,8 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
     assert rec["value_auroc_by_step"]["32"]["episodes"] == 1 and "48" in rec["value_auroc_by_step"]
     md = paths["report"].read_text()
     assert "success_rates.png" in md and "value_traces.png" in md and "a note" in md
+    # 10 episodes, 4 discordant: no true difference reaches 80% power (all 4 the same way give p 0.125)
+    assert rec["detectable_vs_base"] == {"deas-greedy": None} and "deas-greedy none" in md
     with pytest.raises(DeasError, match="different seeds"):
         comparisons([results[0], MethodResult("x", [1], [True], [3])])
 

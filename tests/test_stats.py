@@ -47,3 +47,46 @@ def test_rounds_table_prints_small_p_values_as_below_one_in_a_thousand() -> None
     assert (
         row.split()[0] == "2" and "30.0% [18.1, 45.4] p=0.500" in row and "82.5% [68.1, 91.3] p=<0.001" in row
     )
+
+
+def _power_by_enumeration(episodes: int, rate: float, difference: float) -> float:
+    """The same chance, summed over every (only_better, only_worse) outcome with the exact test itself."""
+    import math
+
+    from deas_vla.recipes.stats import mcnemar_exact
+
+    q = 0.5 + difference / (2 * rate)
+    total = 0.0
+    for n in range(episodes + 1):
+        p_n = math.comb(episodes, n) * rate**n * (1 - rate) ** (episodes - n)
+        for a in range(n + 1):
+            if a > n - a and mcnemar_exact(a, n - a) < 0.05:
+                total += p_n * math.comb(n, a) * q**a * (1 - q) ** (n - a)
+    return total
+
+
+@pytest.mark.parametrize(
+    "episodes, rate, difference", [(12, 0.5, 0.2), (30, 0.36, 0.1), (40, 0.3, 0.0), (9, 1.0, 1.0)]
+)
+def test_mcnemar_power_matches_enumerating_the_exact_test(
+    episodes: int, rate: float, difference: float
+) -> None:
+    from deas_vla.recipes.stats import mcnemar_power
+
+    assert mcnemar_power(episodes, rate, difference) == pytest.approx(
+        _power_by_enumeration(episodes, rate, difference), abs=1e-9
+    )
+
+
+def test_detectable_difference_is_the_first_grid_step_with_the_power() -> None:
+    from deas_vla.errors import DeasError
+    from deas_vla.recipes.stats import detectable_difference, mcnemar_power
+
+    d = detectable_difference(150, 0.36)
+    assert d is not None and mcnemar_power(150, 0.36, d) >= 0.8 > mcnemar_power(150, 0.36, d - 0.005)
+    assert detectable_difference(450, 0.36) < d  # more episodes show smaller differences
+    assert mcnemar_power(150, 0.36, 0.0) < 0.05  # the test's size
+    assert detectable_difference(5, 0.5) is None  # 5 pairs can never give p < 0.05
+    assert detectable_difference(40, 0.0) is None
+    with pytest.raises(DeasError, match="difference"):
+        mcnemar_power(40, 0.1, 0.2)
