@@ -48,6 +48,53 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     return min(1.0, 2 * tail)
 
 
+def _log_binomial(log_fact: np.ndarray, n: int, p: float) -> np.ndarray:
+    """``log P(k)``, ``k = 0..n``, of Binomial(n, p); ``log_fact[k] = log k!``."""
+    k = np.arange(n + 1)
+    with np.errstate(divide="ignore", invalid="ignore"):  # 0 * log(0) counts as 0 where p is 0 or 1
+        hits = np.where(k > 0, k * np.log(p), 0.0)
+        misses = np.where(k < n, (n - k) * np.log1p(-p), 0.0)
+    return log_fact[n] - log_fact[: n + 1] - log_fact[n::-1] + hits + misses
+
+
+def _wins_needed(episodes: int, alpha: float, log_fact: np.ndarray) -> list[int | None]:
+    """Per discordant count ``n = 0..episodes``: the fewest of the ``n`` that the better method must
+    hold for :func:`mcnemar_exact` to give p < ``alpha`` (``None`` where no split does)."""
+    out: list[int | None] = [None]
+    for n in range(1, episodes + 1):
+        small = np.flatnonzero(2 * np.cumsum(np.exp(_log_binomial(log_fact, n, 0.5))) < alpha)
+        out.append(n - int(small[-1]) if len(small) else None)  # min(a, b) <= small[-1] gives p < alpha
+    return out
+
+
+def _power(episodes: int, d: float, diff: float, log_fact: np.ndarray, wins: list[int | None]) -> float:
+    """:func:`mcnemar_power` from the tables of :func:`_tables` (arguments already checked)."""
+    if episodes == 0 or d == 0:
+        return 0.0
+    q = 0.5 + diff / (2 * d)
+    counts = np.exp(_log_binomial(log_fact, episodes, d))  # P(D = n)
+    power = sum(
+        counts[n] * np.exp(_log_binomial(log_fact, n, q)[w:]).sum()
+        for n, w in enumerate(wins)
+        if w is not None
+    )
+    return float(min(1.0, power))
+
+
+def _checked(episodes: int, discordant_rate: float, difference: float) -> tuple[float, float]:
+    d, diff = float(discordant_rate), abs(float(difference))
+    if episodes < 0 or not 0 <= d <= 1 or diff > d:
+        raise DeasError(
+            f"need episodes >= 0 and 0 <= difference <= discordant rate <= 1, got {episodes}, {difference}, {d}"
+        )
+    return d, diff
+
+
+def _tables(episodes: int, alpha: float) -> tuple[np.ndarray, list[int | None]]:
+    log_fact = np.array([math.lgamma(k + 1) for k in range(episodes + 1)])
+    return log_fact, _wins_needed(episodes, alpha, log_fact)
+
+
 def mcnemar_power(episodes: int, discordant_rate: float, difference: float, alpha: float = 0.05) -> float:
     """The chance that :func:`mcnemar_exact` over ``episodes`` paired episodes gives p < ``alpha``
     in favour of the better method, when the true success rates differ by ``difference`` (a
@@ -56,30 +103,8 @@ def mcnemar_power(episodes: int, discordant_rate: float, difference: float, alph
     The discordant count is ``D ~ Binomial(episodes, discordant_rate)`` and, given ``D``, the better
     method's share ``~ Binomial(D, 1/2 + difference / (2 discordant_rate))``; exact sums, no simulation.
     """
-    d, diff = float(discordant_rate), abs(float(difference))
-    if episodes < 0 or not 0 <= d <= 1 or diff > d:
-        raise DeasError(
-            f"need episodes >= 0 and 0 <= difference <= discordant rate <= 1, got {episodes}, {difference}, {d}"
-        )
-    if episodes == 0 or d == 0:
-        return 0.0
-    q = 0.5 + diff / (2 * d)
-    log_fact = np.array([math.lgamma(k + 1) for k in range(episodes + 1)])
-
-    def log_binom(n: int, p: float) -> np.ndarray:  # log P(k) of Binomial(n, p), k = 0..n
-        k = np.arange(n + 1)
-        with np.errstate(divide="ignore", invalid="ignore"):  # 0 * log(0) counts as 0 where p is 0 or 1
-            hits = np.where(k > 0, k * np.log(p), 0.0)
-            misses = np.where(k < n, (n - k) * np.log1p(-p), 0.0)
-        return log_fact[n] - log_fact[: n + 1] - log_fact[n::-1] + hits + misses
-
-    counts = np.exp(log_binom(episodes, d))  # P(D = n)
-    power = 0.0
-    for n in range(1, episodes + 1):
-        small = np.flatnonzero(2 * np.cumsum(np.exp(log_binom(n, 0.5))) < alpha)  # min(a, b) = k: p < alpha
-        if len(small):  # the better method holds all but at most small[-1] of the n
-            power += counts[n] * np.exp(log_binom(n, q)[n - small[-1] :]).sum()
-    return float(min(1.0, power))
+    d, diff = _checked(episodes, discordant_rate, difference)
+    return _power(episodes, d, diff, *_tables(episodes, alpha))
 
 
 def detectable_difference(
@@ -88,10 +113,11 @@ def detectable_difference(
     """The smallest true difference in success rate (a fraction, on a grid of ``step``) that
     :func:`mcnemar_exact` finds at p < ``alpha`` with probability >= ``power`` over ``episodes`` paired
     episodes at this discordant rate; ``None`` when not even the largest possible one is."""
-    steps = int(round(discordant_rate / step))
-    for i in range(1, steps + 1):
+    _checked(episodes, discordant_rate, 0.0)
+    tables = _tables(episodes, alpha)  # what does not depend on the difference, once
+    for i in range(1, int(round(discordant_rate / step)) + 1):
         diff = min(i * step, discordant_rate)
-        if mcnemar_power(episodes, discordant_rate, diff, alpha) >= power:
+        if _power(episodes, discordant_rate, diff, *tables) >= power:
             return diff
     return None
 
