@@ -21,9 +21,9 @@ on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`d
 
 Every stage writes into ``<output>/<task>-<policy>[-pixels][-quick]/`` and is skipped (or resumed)
 when a rerun finds it done (:mod:`deas_vla.recipes.stages`), so an interrupted demo picks up where
-it stopped; each method's evaluation is kept in ``evaluations/`` keyed by the weights it ran
-(:mod:`deas_vla.recipes.eval_cache`), so a rerun evaluates only the methods whose policy or critic
-changed or that are new. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
+it stopped; each method's episodes are kept seed by seed in ``evaluations/`` keyed by the weights
+it ran (:mod:`deas_vla.recipes.eval_cache`), so a rerun evaluates only the methods whose policy or
+critic changed or that are new, and only the seeds not run before. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
 (:func:`deas_vla.recipes.robosuite_env.seeds`). Collection and evaluation run in ``--workers``
 processes or Ray actors (:mod:`deas_vla.recipes.parallel`).
 
@@ -141,6 +141,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         threads=cfg.threads,
         progress=cfg.progress,
         executor=cfg,
+        say=lambda msg: timer.say(f"[demo] {msg}"),
     )
     if reused and len(reused) < len(methods):
         timer.say(f"[demo] evaluate: {', '.join(reused)} reused from {run / CACHE_DIR}")

@@ -1,19 +1,24 @@
-"""The evaluation cache of a demo run: each method's outcomes on a seed list, kept in
-``<run>/evaluations/`` and reused by any later evaluation that would run the same thing.
+"""The evaluation cache of a demo run: each method's outcome on each seed, kept in
+``<run>/evaluations/`` and reused by any later evaluation that runs the same thing on that seed.
 
-An entry is keyed by what decides the outcomes, not by the method's name: the selection rule, the
-content (sha256) of the policy's and the critic's weights, configs and processors (and of the base
-policy where the critic reads its features), N and the temperature where the selection uses them,
-the env settings, the training seed and the seeds. So a rerun that adds a method evaluates only
-that method; a retrained critic or policy (new weights) is evaluated again; and round 1 of
-``--rounds`` (``finetuned`` / ``finetuned-deas`` over round 1's policy and critic) reuses the
-``base`` / ``deas-base`` entries it repeats episode by episode. The V traces along the reference
-method's episodes are kept with its entry, with the critic that traced them; traces by another
-critic (a retrained DEAS critic) run the reference method's episodes again.
+An entry holds one method's episodes, seed by seed, keyed by what decides the outcomes, not by
+the method's name: the selection rule, the content (sha256) of the policy's and the critic's
+weights, configs and processors (and of the base policy where the critic reads its features), N
+and the temperature where the selection uses them, the env settings and the training seed. So a
+rerun that adds a method evaluates only that method; one that adds episodes
+(``--eval-episodes 450`` after 150) runs only the new seeds; a retrained critic or policy (new
+weights) is evaluated again; and round 1 of ``--rounds`` (``finetuned`` / ``finetuned-deas`` over
+round 1's policy and critic) reuses the ``base`` / ``deas-base`` episodes it repeats. The V traces
+along the reference method's episodes are kept with them, with the critic that traced them; a
+seed without a trace by the critic asked for (a retrained DEAS critic) is run again.
 
-Each entry is written atomically as soon as its method's last seed is done (an interrupted
-evaluation keeps the methods it finished). An entry that cannot be read, or whose stored key
-differs from its file name's, stops the run with an error naming the file.
+An episode's outcome depends only on its seed (the env and every runner are reseeded per
+episode), which is what makes a seed's record reusable; a seed run again that comes back with
+another outcome or length than its record stops the run with an error, since the evaluation is
+then not repeatable and no cached table can be trusted. Each entry is written atomically as soon as
+its method's last seed of the evaluation is done (an interrupted evaluation keeps the methods it
+finished). An entry that cannot be read, whose stored key differs from its file name's, or with
+a malformed seed record stops the run with an error naming the file (and the seed).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,12 +34,12 @@ import numpy as np
 
 import deas_vla
 from deas_vla.errors import DeasError
-from deas_vla.recipes.evaluate import Method, new_result, policy_name, select_methods
+from deas_vla.recipes.evaluate import EpisodeRecord, Method, policy_name, records_result, select_methods
 from deas_vla.recipes.stats import MethodResult
 
 CACHE_DIR = "evaluations"
 #: bump when the evaluation itself (episode loop, runners, selection) changes what an entry means
-FORMAT = 1
+FORMAT = 2
 #: the files of a policy or critic folder that decide what it does (not its logs or train records)
 _INPUT_GLOBS = ("config.json", "*.safetensors", "policy_*processor*.json")
 
@@ -57,8 +62,35 @@ def _reads_base_features(critic_dir: str) -> bool:
     return fp.get("source") == "policy"
 
 
+def _to_json(e: EpisodeRecord) -> dict[str, Any]:
+    return {
+        "success": bool(e.success),
+        "length": int(e.length),
+        "seconds": float(e.seconds),
+        "decisions": [[float(x), float(y)] for x, y in e.decisions],
+        "trace": None if e.trace is None else np.asarray(e.trace, dtype=np.float64).tolist(),
+    }
+
+
+def _from_json(seed: str, rec: dict[str, Any]) -> EpisodeRecord:
+    """The record of ``seed``; a ``KeyError`` / ``TypeError`` / ``ValueError`` where it is malformed."""
+    success, length = rec["success"], rec["length"]
+    if not isinstance(success, bool) or not isinstance(length, int) or length < 0:
+        raise ValueError(f"success {success!r} / length {length!r}")
+    trace = rec["trace"]
+    return EpisodeRecord(
+        seed=int(seed),
+        success=success,
+        length=length,
+        seconds=float(rec["seconds"]),
+        decisions=[(float(x), float(y)) for x, y in rec["decisions"]],
+        trace=None if trace is None else np.asarray(trace, dtype=np.float64),
+    )
+
+
 class EvalCache:
-    """Entries ``<folder>/<sha256 of key>.json`` of :func:`evaluate_cached`, for one :class:`BenchSpec`."""
+    """Entries ``<folder>/<sha256 of key>.json`` of :func:`evaluate_cached`, for one :class:`BenchSpec`:
+    per method, its :class:`~deas_vla.recipes.evaluate.EpisodeRecord` by seed."""
 
     def __init__(self, folder: Path, spec: Any) -> None:
         self.folder, self.spec = Path(folder), spec
@@ -71,8 +103,8 @@ class EvalCache:
             self._fingerprints[source] = folder_fingerprint(source)
         return self._fingerprints[source]
 
-    def key(self, method: Method, seeds: Sequence[int]) -> dict[str, Any]:
-        """What decides ``method``'s outcomes on ``seeds`` under this spec (JSON-able)."""
+    def key(self, method: Method) -> dict[str, Any]:
+        """What decides ``method``'s outcome on any seed under this spec (JSON-able)."""
         spec = self.spec
         name = policy_name(method, spec.policies)
         key: dict[str, Any] = {
@@ -84,7 +116,6 @@ class EvalCache:
             "env": dataclasses.asdict(spec.env),
             "task": spec.task,
             "seed": spec.seed,
-            "seeds": [int(s) for s in seeds],
         }
         if method.critic is not None:
             if method.critic not in spec.critics:
@@ -102,65 +133,78 @@ class EvalCache:
         digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
         return self.folder / f"{digest[:32]}.json"
 
-    def get(self, method: Method, seeds: Sequence[int], trace_critic: str | None) -> dict[str, Any] | None:
-        """The entry of ``method`` on ``seeds`` (with V traces by ``trace_critic`` when given), or ``None``."""
-        key = self.key(method, seeds)
+    def _read(self, method: Method) -> tuple[Path, dict[str, Any], dict[int, EpisodeRecord]]:
+        """``(path, entry, records by seed)`` of ``method``'s entry (an empty one where none is kept)."""
+        key = self.key(method)
         path = self.path(key)
         if not path.is_file():
-            return None
+            return path, {"key": key, "method": method.name, "traced_by": None, "episodes": {}}, {}
         try:
             entry = json.loads(path.read_text())
-            stored, outcome = entry["key"], entry["result"]
-            complete = len(outcome["successes"]) == len(outcome["lengths"]) == len(key["seeds"])
+            stored, episodes = entry["key"], entry["episodes"]
+            if not isinstance(episodes, dict):
+                raise TypeError("episodes is not a mapping of seeds")
         except (ValueError, KeyError, TypeError) as exc:
             raise DeasError(
                 f"{path}: unreadable evaluation cache entry ({exc}); delete it to evaluate again"
             ) from None
-        if stored != json.loads(json.dumps(key)) or not complete:
+        if stored != json.loads(json.dumps(key)):
             raise DeasError(
-                f"{path}: this evaluation cache entry is not the evaluation its name says (key or "
-                f"outcome count differs); delete it to evaluate again"
+                f"{path}: this evaluation cache entry is not the evaluation its name says (its key "
+                f"differs); delete it to evaluate again"
             )
-        if trace_critic is not None and entry.get("traced_by") != self._fingerprint(trace_critic):
-            return None
-        return entry
+        records = {}
+        for seed, rec in episodes.items():
+            try:
+                records[int(seed)] = _from_json(seed, rec)
+            except (ValueError, KeyError, TypeError) as exc:
+                raise DeasError(
+                    f"{path}: seed {seed}: malformed episode record ({exc}); delete the file to "
+                    f"evaluate again"
+                ) from None
+        return path, entry, records
 
-    def put(
-        self,
-        method: Method,
-        result: MethodResult,
-        traces: Sequence[np.ndarray],
-        trace_critic: str | None,
-    ) -> Path:
+    def records(self, method: Method, trace_critic: str | None = None) -> dict[int, EpisodeRecord]:
+        """``method``'s kept episodes by seed; with ``trace_critic``, only those whose V trace that
+        critic made (the others must run again to be traced)."""
+        _, entry, records = self._read(method)
+        if trace_critic is None:
+            return records
+        if entry["traced_by"] != self._fingerprint(trace_critic):
+            return {}
+        return {s: e for s, e in records.items() if e.trace is not None}
+
+    def put(self, method: Method, records: Sequence[EpisodeRecord], trace_critic: str | None) -> Path:
+        """Add ``records`` (traced by ``trace_critic`` where they carry traces) to ``method``'s
+        entry, atomically. A seed kept with another outcome or length is an error."""
         from deas_vla.checkpoint import atomic_write_json
 
-        key = self.key(method, result.seeds)
-        entry = {
-            "key": key,
-            "method": method.name,
-            "result": {
-                "successes": [bool(s) for s in result.successes],
-                "lengths": [int(k) for k in result.lengths],
-                "seconds": result.seconds,
-                "score_spread": result.score_spread,
-                "diversity": result.diversity,
-            },
-            "traced_by": self._fingerprint(trace_critic) if traces and trace_critic else None,
-            "traces": [np.asarray(t, dtype=np.float64).tolist() for t in traces],
-        }
+        path, entry, kept = self._read(method)
+        episodes = entry["episodes"]
+        if any(e.trace is not None for e in records):
+            if trace_critic is None:
+                raise DeasError(f"{method.name}: traced episodes need the critic that traced them")
+            by = self._fingerprint(trace_critic)
+            if entry["traced_by"] != by:  # traces by another critic are not this critic's: drop them
+                for rec in episodes.values():
+                    rec["trace"] = None
+                entry["traced_by"] = by
+        for e in records:
+            old = kept.get(e.seed)
+            if old is not None and (old.success, old.length) != (e.success, e.length):
+                raise DeasError(
+                    f"{path}: {method.name} on seed {e.seed} gave success {e.success} in {e.length} "
+                    f"steps, but its kept episode had {old.success} in {old.length}: the evaluation "
+                    f"does not repeat, so no cached result can be trusted (was the env or a runner "
+                    f"changed without new weights? then raise FORMAT in {__name__})"
+                )
+            rec = _to_json(e)
+            if rec["trace"] is None and str(e.seed) in episodes:
+                rec["trace"] = episodes[str(e.seed)].get("trace")
+            episodes[str(e.seed)] = rec
         self.folder.mkdir(parents=True, exist_ok=True)
-        path = self.path(key)
         atomic_write_json(entry, path)
         return path
-
-
-def _result(method: Method, n: int, seeds: Sequence[int], entry: dict[str, Any]) -> MethodResult:
-    r = new_result(method, n)
-    out = entry["result"]
-    r.seeds = [int(s) for s in seeds]
-    r.successes, r.lengths, r.seconds = list(out["successes"]), list(out["lengths"]), float(out["seconds"])
-    r.score_spread, r.diversity = out["score_spread"], out["diversity"]
-    return r
 
 
 def evaluate_cached(
@@ -174,32 +218,41 @@ def evaluate_cached(
     threads: int = 1,
     progress: bool = True,
     executor: Any = None,
+    say: Callable[[str], Any] | None = None,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool], list[str]]:
     """:func:`~deas_vla.recipes.parallel.evaluate_all` of ``spec.methods`` (a
-    :class:`~deas_vla.recipes.workbench.BenchSpec`) on ``seeds``, running only the methods that
-    ``folder`` holds no entry for. Returns the results in table order, the V traces along the
-    reference method's episodes (when ``spec.trace``) and their outcomes, and the names reused."""
+    :class:`~deas_vla.recipes.workbench.BenchSpec`) on ``seeds``, running each method only on the
+    seeds ``folder`` holds no episode of (methods missing the same seeds run together). Returns the
+    results in table order, the V traces along the reference method's episodes (when
+    ``spec.trace``) and their outcomes, and the names whose every seed was reused; ``say`` is told
+    of methods reused on some seeds only."""
     from deas_vla.recipes.parallel import evaluate_all
 
+    seeds = [int(s) for s in seeds]
     methods = select_methods(spec.methods, reference=reference)
     cache = EvalCache(folder, spec)
     trace_critic = spec.critics.get("deas") if spec.trace else None
-    found = {m.name: cache.get(m, seeds, trace_critic if m.name == reference else None) for m in methods}
-    todo = [m for m in methods if found[m.name] is None]
-    fresh: dict[str, MethodResult] = {}
-    traces: list[np.ndarray] = []
-    trace_success: list[bool] = []
-    if todo:
-        by_name = {m.name: m for m in todo}
+    known = {m.name: cache.records(m, trace_critic if m.name == reference else None) for m in methods}
+    missing = {m.name: tuple(s for s in seeds if s not in known[m.name]) for m in methods}
+    groups: dict[tuple[int, ...], list[Method]] = {}
+    for m in methods:
+        if missing[m.name]:
+            groups.setdefault(missing[m.name], []).append(m)
+            if say is not None and len(missing[m.name]) < len(seeds):
+                reused = len(seeds) - len(missing[m.name])
+                say(f"evaluate: {m.name} reused on {reused} of {len(seeds)} seeds from {folder}")
+    by_name = {m.name: m for m in methods}
 
-        def keep(result: MethodResult, tr: list[np.ndarray], ok: list[bool]) -> None:
-            cache.put(by_name[result.name], result, tr, trace_critic)
+    def keep(name: str, records: list[EpisodeRecord]) -> None:
+        cache.put(by_name[name], records, trace_critic if name == reference else None)
+        known[name].update({e.seed: e for e in records})
 
-        results, traces, trace_success = evaluate_all(
+    for todo_seeds, todo in groups.items():
+        evaluate_all(
             build,
             dataclasses.replace(spec, methods=tuple(m.name for m in todo)),
             todo,
-            seeds,
+            todo_seeds,
             spec.n,
             workers=workers,
             threads=threads,
@@ -208,10 +261,11 @@ def evaluate_cached(
             executor=executor,
             on_method=keep,
         )
-        fresh = {r.name: r for r in results}
-    ref = found.get(reference)
-    if ref is not None and trace_critic is not None:
-        traces = [np.asarray(t, dtype=np.float64) for t in ref["traces"]]
-        trace_success = list(ref["result"]["successes"])
-    out = [fresh[m.name] if m.name in fresh else _result(m, spec.n, seeds, found[m.name]) for m in methods]
-    return out, traces, trace_success, [m.name for m in methods if found[m.name] is not None]
+    out = [records_result(m, spec.n, [known[m.name][s] for s in seeds]) for m in methods]
+    traces: list[np.ndarray] = []
+    trace_success: list[bool] = []
+    ref = [known[reference][s] for s in seeds]
+    if trace_critic is not None and all(e.trace is not None for e in ref):
+        traces = [np.asarray(e.trace, dtype=np.float64) for e in ref]
+        trace_success = [e.success for e in ref]
+    return out, traces, trace_success, [m.name for m in methods if not missing[m.name]]

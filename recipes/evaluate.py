@@ -249,11 +249,34 @@ def new_result(method: Method, n: int) -> MethodResult:
     )
 
 
-def decision_stats(result: MethodResult, decisions: Sequence[dict[str, float]]) -> None:
-    """Put the mean candidate-score spread and candidate diversity of ``decisions`` on ``result``."""
-    if decisions and result.cost > 1:
-        result.score_spread = float(np.mean([d["spread"] for d in decisions]))
-        result.diversity = float(np.mean([d["diversity"] for d in decisions]))
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode of one method: what a table needs of it, and what the evaluation
+    cache (:mod:`deas_vla.recipes.eval_cache`) keeps per seed."""
+
+    seed: int
+    success: bool
+    length: int
+    seconds: float
+    #: ``(score spread, candidate diversity)`` of each best-of-N decision (empty for a policy alone)
+    decisions: list[tuple[float, float]] = field(default_factory=list)
+    #: ``V(s_t)`` along the episode by the trace critic, ``(T,)``; ``None`` when not traced
+    trace: np.ndarray | None = None
+
+
+def records_result(method: Method, n: int, records: Sequence[EpisodeRecord]) -> MethodResult:
+    """``method``'s result over ``records`` (in their order): outcomes, lengths, the summed episode
+    seconds, and the mean candidate-score spread and diversity over all its decisions."""
+    r = new_result(method, n)
+    r.seeds = [e.seed for e in records]
+    r.successes = [e.success for e in records]
+    r.lengths = [e.length for e in records]
+    r.seconds = sum(e.seconds for e in records)
+    decisions = [d for e in records for d in e.decisions]
+    if decisions and r.cost > 1:
+        r.score_spread = float(np.mean([d[0] for d in decisions]))
+        r.diversity = float(np.mean([d[1] for d in decisions]))
+    return r
 
 
 def evaluate_method(

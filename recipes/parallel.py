@@ -56,7 +56,7 @@ import numpy as np
 
 from deas_vla.config import option
 from deas_vla.errors import DeasError, require
-from deas_vla.recipes.evaluate import Method, decision_stats, evaluate_method, new_result, value_traces
+from deas_vla.recipes.evaluate import EpisodeRecord, Method, evaluate_method, records_result, value_traces
 from deas_vla.recipes.stats import MethodResult
 
 EXECUTORS = ("local", "ray")
@@ -129,21 +129,27 @@ def _init(build: Callable[[Any], Any], arg: Any, threads: int) -> None:
     _WORKER["bench"] = build(arg)
 
 
-def _run(job: tuple[str, tuple[int, ...], bool]) -> dict[str, Any]:
+def _run(job: tuple[str, tuple[int, ...], bool]) -> list[EpisodeRecord]:
+    """The records of one block of seeds of one method (V traced along them for the reference)."""
     method, seeds, trace = job
     bench: Workbench = _WORKER["bench"]
     runner = bench.runners[method]
-    runner.decisions = []
     keep = trace and bench.trace_critic is not None
-    res, eps = evaluate_method(bench.env, runner, method, seeds, progress=False, keep_episodes=keep)
-    return {
-        "method": method,
-        "successes": res.successes,
-        "lengths": res.lengths,
-        "seconds": res.seconds,
-        "decisions": runner.decisions,
-        "traces": value_traces(bench.trace_critic, eps, bench.embedding_key) if keep else [],
-    }
+    out = []
+    for seed in seeds:
+        runner.decisions = []
+        res, eps = evaluate_method(bench.env, runner, method, [seed], progress=False, keep_episodes=keep)
+        out.append(
+            EpisodeRecord(
+                seed=int(seed),
+                success=bool(res.successes[0]),
+                length=int(res.lengths[0]),
+                seconds=res.seconds,
+                decisions=[(float(d["spread"]), float(d["diversity"])) for d in runner.decisions],
+                trace=value_traces(bench.trace_critic, eps, bench.embedding_key)[0] if keep else None,
+            )
+        )
+    return out
 
 
 def _collector(make: tuple[Callable[[], Any], Any]) -> tuple[Any, Any]:
@@ -332,13 +338,14 @@ def evaluate_all(
     progress: bool = True,
     reference: str = "base",
     executor: ExecutorOptions | None = None,
-    on_method: Callable[[MethodResult, list[np.ndarray], list[bool]], Any] | None = None,
+    on_method: Callable[[str, list[EpisodeRecord]], Any] | None = None,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool]]:
     """Every method on ``seeds`` in ``workers`` processes (local executor, 1: in this one) or Ray
     actors (``executor.executor == "ray"``). Returns the results in ``methods`` order, the V traces
     along the reference method's episodes and their outcomes; identical for every executor and
-    worker count. ``on_method(result, traces, trace_success)`` is called as soon as all of one
-    method's seeds are done (the traces are empty but for the reference), e.g. to keep it."""
+    worker count. ``on_method(name, records)`` is called as soon as all of one method's seeds are
+    done, with its :class:`~deas_vla.recipes.evaluate.EpisodeRecord` list in seed order (traced
+    for the reference only), e.g. to keep them."""
     from tqdm.auto import tqdm
 
     seeds = [int(s) for s in seeds]
@@ -354,20 +361,18 @@ def evaluate_all(
         disable=not progress,
         leave=False,
     )
-    by_name = {m.name: m for m in methods}
     left = Counter(job[0] for job in jobs)
-    outs: dict[int, dict[str, Any]] = {}
+    outs: dict[int, list[EpisodeRecord]] = {}
     for j, out in _job_outputs(build, arg, jobs, workers, threads, executor):
         outs[j] = out
         bar.update(len(jobs[j][1]))
         name = jobs[j][0]
         left[name] -= 1
         if on_method is not None and left[name] == 0:
-            mine = [outs[i] for i in range(len(jobs)) if jobs[i][0] == name]
-            done, traces, trace_success = merge_results([by_name[name]], seeds, n, mine, reference)
-            on_method(done[0], traces, trace_success)
+            on_method(name, [e for i in range(len(jobs)) if jobs[i][0] == name for e in outs[i]])
     bar.close()
-    return merge_results(methods, seeds, n, [outs[j] for j in range(len(jobs))], reference)
+    by_method = {m.name: [e for j in range(len(jobs)) if jobs[j][0] == m.name for e in outs[j]] for m in methods}
+    return merge_results(methods, seeds, n, by_method, reference)
 
 
 def _job_outputs(
@@ -399,25 +404,25 @@ def _job_outputs(
 
 
 def merge_results(
-    methods: Sequence[Method], seeds: Sequence[int], n: int, outs: Sequence[dict[str, Any]], reference: str
+    methods: Sequence[Method],
+    seeds: Sequence[int],
+    n: int,
+    records: dict[str, Sequence[EpisodeRecord]],
+    reference: str,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool]]:
-    """The per-method results from the job records ``outs`` (in job order, i.e. seed order)."""
+    """The per-method results from each method's episode ``records`` (in seed order), the V traces
+    along the reference method's episodes and their outcomes (empty where it was not traced)."""
     results: list[MethodResult] = []
     traces: list[np.ndarray] = []
     trace_success: list[bool] = []
     for m in methods:
-        mine = [o for o in outs if o["method"] == m.name]
-        r = new_result(m, n)
-        r.seeds = list(seeds)
-        r.successes = [s for o in mine for s in o["successes"]]
-        r.lengths = [k for o in mine for k in o["lengths"]]
-        if len(r.successes) != len(seeds):  # a block counted twice or lost: never silently
-            raise DeasError(f"{m.name}: {len(r.successes)} outcomes for {len(seeds)} seeds")
-        r.seconds = sum(o["seconds"] for o in mine)
-        decision_stats(r, [d for o in mine for d in o["decisions"]])
-        if m.name == reference:
-            traces = [t for o in mine for t in o["traces"]]
-            trace_success = list(r.successes) if traces else []
+        mine = list(records.get(m.name, ()))
+        if [e.seed for e in mine] != [int(s) for s in seeds]:  # a block counted twice or lost: never silently
+            raise DeasError(f"{m.name}: {len(mine)} outcomes for {len(seeds)} seeds, or not in seed order")
+        r = records_result(m, n, mine)
+        if m.name == reference and mine and all(e.trace is not None for e in mine):
+            traces = [np.asarray(e.trace, dtype=np.float64) for e in mine]
+            trace_success = list(r.successes)
         results.append(r)
     return results, traces, trace_success
 

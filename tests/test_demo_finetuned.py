@@ -88,11 +88,16 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     assert rounds["first_policy"] in ("base", "filtered-bc", "bc-all", "awr")
     assert [r["round"] for r in rounds["rounds"]] == [1, 2]
     assert [r["method"] for r in rounds["rounds"][1]["results"]] == ["base", "finetuned", "finetuned-deas"]
-    # one evaluation cache entry per evaluation: 9 methods, 4 policies on dev seeds (to choose round
-    # 1's), round 2 alone and guided; round 1 alone repeats its policy's row, and guided repeats
-    # deas-base when that policy is base
-    entries = [json.loads(p.read_text())["method"] for p in (run / "evaluations").glob("*.json")]
-    assert len(entries) == 9 + 4 + (rounds["first_policy"] != "base") + 2
+    # one evaluation cache entry per policy + critic + selection: 9 methods, round 2 alone and guided;
+    # round 1 alone repeats its policy's row, and guided repeats deas-base when that policy is base.
+    # The 4 policies' dev-seed episodes (to choose round 1's) join their entries beside the eval seed.
+    from deas_vla.recipes.robosuite_env import seeds
+
+    entries = [json.loads(p.read_text()) for p in (run / "evaluations").glob("*.json")]
+    assert len(entries) == 9 + (rounds["first_policy"] != "base") + 2
+    both = sorted(seeds("eval", 1, "Lift") + seeds("dev", 1, "Lift"))
+    kept = {e["method"]: sorted(map(int, e["episodes"])) for e in entries}
+    assert [kept[name] for name in ("base", "filtered-bc", "bc-all", "awr")] == [both] * 4
     r2 = run / "round_2"
     assert load_rollouts(r2 / "rollouts").num_episodes == 3
     assert load_rollouts(r2 / "all_rollouts").num_episodes == 6

@@ -1,6 +1,7 @@
 """The demo's evaluation cache on real robosuite episodes: entries keyed by the weights a method
-runs (not its name), reused by a rerun, redone when a critic's weights change or V traces are
-missing, kept per method when an evaluation stops half way, and a damaged entry is an error."""
+runs (not its name), reused by a rerun seed by seed (more episodes run only the new seeds), redone
+when a critic's weights change or V traces are missing, kept per method when an evaluation stops
+half way; a damaged entry, and a seed that does not repeat its kept outcome, are errors."""
 
 from __future__ import annotations
 
@@ -82,13 +83,79 @@ def test_reuse_by_content_not_name_and_redo_on_new_weights(tmp_path: Path) -> No
     _, _, _, reused = evaluate_cached(cache, build_workbench, _spec(new, trace=False), SEEDS, progress=False)
     assert reused == ["base"] and len(list(cache.glob("*.json"))) == 3
     # V traced by the new critic: the base's episodes are run again (its traces were the old critic's)
-    assert EvalCache(cache, _spec(new)).get(METHODS["base"], SEEDS, new) is None
+    assert EvalCache(cache, _spec(new)).records(METHODS["base"], new) == {}
     res, traces3, _, reused = evaluate_cached(cache, build_workbench, _spec(new), SEEDS, progress=False)
     assert reused == ["deas-base"] and _outcomes(res[:1]) == _outcomes(results[:1])
     assert len(traces3) == 3 and [t.tolist() for t in traces3] != [t.tolist() for t in traces]
-    assert EvalCache(cache, _spec(new)).get(METHODS["base"], SEEDS, new) is not None
-    # other seeds are another evaluation
-    assert EvalCache(cache, _spec(critic)).get(METHODS["base"], SEEDS[:2], None) is None
+    assert sorted(EvalCache(cache, _spec(new)).records(METHODS["base"], new)) == SEEDS
+
+
+class _Counting:
+    """A runner that notes each seed it is reset to (the evaluation runs in this process)."""
+
+    def __init__(self, runner, seen: list[int]) -> None:
+        self.runner, self.seen = runner, seen
+
+    def reset(self, seed: int) -> None:
+        self.seen.append(seed)
+        self.runner.reset(seed)
+
+    def __call__(self, obs):
+        return self.runner(obs)
+
+    @property
+    def decisions(self) -> list:  # the guided runner's decision statistics, as the evaluation reads them
+        return self.runner.decisions
+
+    @decisions.setter
+    def decisions(self, value: list) -> None:
+        self.runner.decisions = value
+
+
+def test_more_episodes_run_only_the_new_seeds(tmp_path: Path) -> None:
+    critic = _critic(tmp_path / "critic", 0)
+    seen: dict[str, list[int]] = {"base": [], "deas-base": []}
+
+    def counting(spec: BenchSpec):
+        bench = build_workbench(spec)
+        bench.runners = {k: _Counting(r, seen[k]) for k, r in bench.runners.items()}
+        return bench
+
+    cache = tmp_path / "evaluations"
+    evaluate_cached(cache, counting, _spec(critic), SEEDS[:2], progress=False)
+    assert seen == {"base": SEEDS[:2], "deas-base": SEEDS[:2]}
+    messages: list[str] = []
+    grown, traces, ok, reused = evaluate_cached(
+        cache, counting, _spec(critic), SEEDS, progress=False, say=messages.append
+    )
+    assert seen == {"base": SEEDS, "deas-base": SEEDS} and reused == []  # only the third seed ran
+    assert messages == [f"evaluate: {m} reused on 2 of 3 seeds from {cache}" for m in ("base", "deas-base")]
+    assert len(list(cache.glob("*.json"))) == 2  # one entry per method, grown in place
+
+    # the same table, traces and decision statistics as one evaluation of all three seeds at once
+    whole, traces1, ok1, _ = evaluate_cached(
+        tmp_path / "fresh", build_workbench, _spec(critic), SEEDS, progress=False
+    )
+    assert _outcomes(grown) == _outcomes(whole) and ok == ok1 == whole[0].successes
+    assert [t.tolist() for t in traces] == [t.tolist() for t in traces1]
+    assert grown[1].score_spread is not None and grown[1].score_spread == whole[1].score_spread and grown[1].diversity == whole[1].diversity
+    # fewer seeds, in another order: all reused, in the order asked
+    part, _, _, reused = evaluate_cached(cache, counting, _spec(critic), SEEDS[:0:-1], progress=False)
+    assert reused == ["base", "deas-base"] and seen["base"] == SEEDS
+    assert [r.successes for r in part] == [r.successes[:0:-1] for r in whole]
+
+
+def test_a_seed_that_does_not_repeat_its_kept_outcome_stops_the_run(tmp_path: Path) -> None:
+    cache = tmp_path / "evaluations"
+    critic = _critic(tmp_path / "critic", 0)
+    evaluate_cached(cache, build_workbench, _spec(critic, ("base",), trace=False), SEEDS, progress=False)
+    (entry,) = cache.glob("*.json")
+    record = json.loads(entry.read_text())
+    record["episodes"][str(SEEDS[1])]["length"] += 1  # as if the env had changed under the same key
+    entry.write_text(json.dumps(record))
+    # tracing V runs the base's episodes again, which meets the altered record
+    with pytest.raises(DeasError, match=rf"{entry.name}: base on seed {SEEDS[1]} gave .* does not repeat"):
+        evaluate_cached(cache, build_workbench, _spec(critic, ("base",)), SEEDS, progress=False)
 
 
 class _Stops:
@@ -128,14 +195,14 @@ def test_a_damaged_entry_names_its_file(tmp_path: Path) -> None:
     with pytest.raises(DeasError, match=rf"{entry.name}: unreadable evaluation cache entry .*delete it"):
         evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     record = json.loads(good)
-    record["key"]["seeds"] = SEEDS[:2]
+    record["key"]["seed"] = 1
     entry.write_text(json.dumps(record))
     with pytest.raises(DeasError, match=rf"{entry.name}: this evaluation cache entry is not the evaluation"):
         evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     record = json.loads(good)
-    record["result"]["successes"] = record["result"]["successes"][:2]
+    del record["episodes"][str(SEEDS[1])]["success"]
     entry.write_text(json.dumps(record))
-    with pytest.raises(DeasError, match="outcome count differs"):
+    with pytest.raises(DeasError, match=rf"{entry.name}: seed {SEEDS[1]}: malformed episode record"):
         evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     with pytest.raises(DeasError, match=r"nothing: no config.json and \*.safetensors"):
         folder_fingerprint(tmp_path / "nothing")

@@ -16,7 +16,7 @@ ray = pytest.importorskip("ray", reason="ray is not installed: pip install 'deas
 pytest.importorskip("robosuite", reason="the robosuite recipes need the sim extra")
 
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes.evaluate import select_methods  # noqa: E402
+from deas_vla.recipes.evaluate import records_result, select_methods  # noqa: E402
 from deas_vla.recipes.parallel import (  # noqa: E402
     ExecutorOptions,
     Workbench,
@@ -117,6 +117,7 @@ def test_ray_table_equals_the_local_one_and_a_dead_worker_is_rerun(
     # the worker running bc-all's block with seed 903 dies: that block is rerun on a new worker
     capsys.readouterr()
     arg = {"die_at": 903, "marker": str(tmp_path / "died")}
+    by_name = {m.name: m for m in methods}
     finished = []  # each method once, complete, as soon as its last block is back
     again = evaluate_all(
         build_bench,
@@ -127,7 +128,7 @@ def test_ray_table_equals_the_local_one_and_a_dead_worker_is_rerun(
         workers=2,
         progress=False,
         executor=RAY,
-        on_method=lambda r, traces, ok: finished.append(r),
+        on_method=lambda name, records: finished.append(records_result(by_name[name], 1, records)),
     )[0]
     assert sorted(_table(finished)) == sorted(_table(local_results))
     err = capsys.readouterr().err
