@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from deas_vla.metrics import auroc
-from deas_vla.recipes.stats import MethodResult, comparisons, detectable_difference, format_p
+from deas_vla.recipes.stats import MethodResult, comparisons, detectable_difference, format_p, paired_against
 
 
 def _label(r: MethodResult) -> str:
@@ -149,11 +149,13 @@ def write_report(
     comp = comparisons(results)
     detectable = detectable_vs_reference(results, comp)
     v_auroc = value_auroc_by_step(traces, trace_successes)
+    vs_deas = paired_against(results, "deas")
     record = {
         "meta": meta,
         "results": [r.summary() for r in results],
         "paired_vs_base": comp,
         "detectable_vs_base": detectable,
+        "paired_vs_deas": vs_deas,
         "value_auroc_by_step": v_auroc,
         "notes": list(notes),
         "per_episode": {
@@ -181,6 +183,17 @@ def write_report(
             f"How large a difference {n} episodes can show: the smallest true difference from base (points) that "
             f"the McNemar test finds at p < 0.05 in 80% of such evaluations, at each method's observed share of "
             f"discordant episodes: {parts}. A smaller true difference usually reads as a tie.",
+            "",
+        ]
+    if vs_deas:
+        parts = "; ".join(
+            f"{name} {100 * c['difference']:+.1f} ({c['only_method']} against {c['only_other']}, "
+            f"p {format_p(c['mcnemar_p'])})"
+            for name, c in vs_deas.items()
+        )
+        md += [
+            f"`deas` against each other method, paired on the same seeds (points; episodes only `deas` "
+            f"solved against episodes only the other solved; exact McNemar p): {parts}.",
             "",
         ]
     if v_auroc:

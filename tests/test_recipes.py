@@ -337,6 +337,19 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
     assert "success_rates.png" in md and "value_traces.png" in md and "a note" in md
     # 10 episodes, 4 discordant: no true difference reaches 80% power (all 4 the same way give p 0.125)
     assert rec["detectable_vs_base"] == {"deas-greedy": None} and "deas-greedy none" in md
+    assert rec["paired_vs_deas"] == {} and "`deas` against each other method" not in md
+    # the targets compare deas with each baseline: paired, with its discordant counts
+    named = [
+        MethodResult("base", seeds_, [False] * 10, [50] * 10),
+        MethodResult("qc", seeds_, [True] * 6 + [False] * 4, [50] * 10),
+        MethodResult("deas", seeds_, [True] * 3 + [False] * 3 + [True] * 4, [50] * 10),
+    ]
+    rec = json.loads(write_report(tmp_path / "named", named, {"title": "t"})["results"].read_text())
+    assert rec["paired_vs_deas"] == {
+        "qc": {"difference": pytest.approx(0.1), "only_method": 4, "only_other": 3, "mcnemar_p": 1.0}
+    }
+    md = (tmp_path / "named" / "report.md").read_text()
+    assert "`deas` against each other method" in md and "qc +10.0 (4 against 3, p 1.000)" in md
     with pytest.raises(DeasError, match="different seeds"):
         comparisons([results[0], MethodResult("x", [1], [True], [3])])
 
