@@ -169,6 +169,12 @@ class DemoConfig(ExecutorOptions):
     )
     workers: int = option(2, help="collection and evaluation processes (or Ray actors with --executor ray)")
     seed: int = option(0, help="training seed")
+    critic_seed: int | None = option(
+        None,
+        help="training seed of the DEAS, H=1 and QC critics (default: --seed); another value retrains the "
+        "critics (and what they score) on the same rollouts, base and actor: run it on a copy of the run "
+        "folder to compare critic seeds",
+    )
     eval_split: str = option(
         "eval",
         help="seeds to evaluate on: eval (the reported ones) or dev (for choosing settings)",
@@ -290,6 +296,11 @@ class DemoConfig(ExecutorOptions):
             used.add("deas")
         return [c for c in CRITIC_STAGES if c in used]
 
+    @property
+    def critics_seed(self) -> int:
+        """The critics' training seed: ``--critic-seed``, else ``--seed``."""
+        return self.seed if self.critic_seed is None else self.critic_seed
+
     def stage_settings(self) -> dict[str, dict[str, Any]]:
         """What each stage's output depends on (each includes the stages before it)."""
         env = {
@@ -308,6 +319,7 @@ class DemoConfig(ExecutorOptions):
         rollouts = {**(bc if self.policy == "diffusion" else env), "episodes": self.episodes}
         critic = {
             **rollouts,
+            **({"critic_seed": self.critic_seed} if self.critic_seed not in (None, self.seed) else {}),
             "critic_steps": self.critic_steps,
             "critic_width": self.critic_width,
             "critic_depth": self.critic_depth,

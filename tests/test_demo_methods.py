@@ -302,3 +302,17 @@ def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
     (run / "critic_qc" / "eval.json").unlink()
     run_demo(cfg)
     assert (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns == stamp
+    # --critic-seed: its own value as --seed changes nothing; another retrains the critic (and its
+    # chunk table) under that seed on the same rollouts
+    rollouts = (run / "rollouts" / "meta" / "info.json").stat().st_mtime_ns
+    weights = (run / "critic_qc" / "model.safetensors").read_bytes()
+    cfg.critic_seed = 0
+    run_demo(cfg)
+    assert (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns == stamp
+    assert (run / "critic_qc" / "model.safetensors").read_bytes() == weights
+    cfg.critic_seed = 1
+    assert "--critic-seed 1" in demo_command(cfg)
+    run_demo(cfg)
+    assert json.loads((run / "critic_qc" / "train_config.json").read_text())["seed"] == 1
+    assert (run / "critic_qc" / "model.safetensors").read_bytes() != weights
+    assert (run / "rollouts" / "meta" / "info.json").stat().st_mtime_ns == rollouts
