@@ -363,16 +363,19 @@ def evaluate_all(
     )
     left = Counter(job[0] for job in jobs)
     outs: dict[int, list[EpisodeRecord]] = {}
+
+    def records_of(name: str) -> list[EpisodeRecord]:  # in job order, i.e. seed order
+        return [e for j in range(len(jobs)) if jobs[j][0] == name for e in outs[j]]
+
     for j, out in _job_outputs(build, arg, jobs, workers, threads, executor):
         outs[j] = out
         bar.update(len(jobs[j][1]))
         name = jobs[j][0]
         left[name] -= 1
         if on_method is not None and left[name] == 0:
-            on_method(name, [e for i in range(len(jobs)) if jobs[i][0] == name for e in outs[i]])
+            on_method(name, records_of(name))
     bar.close()
-    by_method = {m.name: [e for j in range(len(jobs)) if jobs[j][0] == m.name for e in outs[j]] for m in methods}
-    return merge_results(methods, seeds, n, by_method, reference)
+    return merge_results(methods, seeds, n, {m.name: records_of(m.name) for m in methods}, reference)
 
 
 def _job_outputs(

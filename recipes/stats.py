@@ -222,13 +222,14 @@ def paired_against(results: Sequence[MethodResult], name: str) -> dict[str, dict
     """``name`` against every other method but ``base``, paired on the same seeds: the difference in
     success rate (``name`` minus the other), the discordant counts (``only_method``: only ``name``
     succeeded; ``only_other``) and the exact McNemar p-value. Empty when ``name`` was not evaluated."""
-    if not any(r.name == name for r in results):
+    me = next((r for r in results if r.name == name), None)
+    if me is None:
         return {}
     out: dict[str, dict[str, float]] = {}
     for r in results:
         if r.name in (name, "base"):
             continue
-        c = comparisons([r, *[m for m in results if m.name == name]], reference=r.name)[name]
+        c = comparisons([r, me], reference=r.name)[name]
         out[r.name] = {
             "difference": c["difference"],
             "only_method": c["only_method"],
