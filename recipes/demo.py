@@ -23,9 +23,10 @@ Every stage writes into ``<output>/<task>-<policy>[-pixels][-quick]/`` and is sk
 when a rerun finds it done (:mod:`deas_vla.recipes.stages`), so an interrupted demo picks up where
 it stopped; each method's episodes are kept seed by seed in ``evaluations/`` keyed by the weights
 it ran (:mod:`deas_vla.recipes.eval_cache`), so a rerun evaluates only the methods whose policy or
-critic changed or that are new, and only the seeds not run before. Seeds: collection, BC demos, dev and evaluation use disjoint fixed ranges
-(:func:`deas_vla.recipes.robosuite_env.seeds`). Collection and evaluation run in ``--workers``
-processes or Ray actors (:mod:`deas_vla.recipes.parallel`).
+critic changed or that are new, and only the seeds not run before. Seeds: collection, BC demos,
+dev and evaluation use disjoint fixed ranges (:func:`deas_vla.recipes.robosuite_env.seeds`).
+Collection and evaluation run in ``--workers`` processes or Ray actors
+(:mod:`deas_vla.recipes.parallel`).
 
 This module is the order of the stages and the report; the settings and presets are
 :mod:`deas_vla.recipes.demo_config`, the training stages :mod:`deas_vla.recipes.demo_stages`, and

@@ -297,7 +297,7 @@ class DemoConfig(ExecutorOptions):
         return [c for c in CRITIC_STAGES if c in used]
 
     @property
-    def critics_seed(self) -> int:
+    def critic_training_seed(self) -> int:
         """The critics' training seed: ``--critic-seed``, else ``--seed``."""
         return self.seed if self.critic_seed is None else self.critic_seed
 

@@ -41,7 +41,7 @@ def critic_train_config(
         expectile=cfg.expectile,
         q_hidden=widths,
         v_hidden=widths,
-        seed=cfg.critics_seed,
+        seed=cfg.critic_training_seed,
         save_every=max(250, cfg.critic_steps // 4),
         eval_every=cfg.critic_steps,
         resume=(out / "train_config.json").is_file(),
@@ -68,7 +68,8 @@ def train_stage_critic(
         from deas_vla.recipes.qc import sampler_for, train_qc_critic
 
         tc = dataclasses.replace(critic_train_config(cfg, dataset, out, cfg.horizon), resume=False)
-        return train_qc_critic(tc, sampler_for(policy, seed=cfg.critics_seed), cfg.qc_samples, policy_name=cfg.policy)
+        sampler = sampler_for(policy, seed=cfg.critic_training_seed)
+        return train_qc_critic(tc, sampler, cfg.qc_samples, policy_name=cfg.policy)
     horizon = cfg.horizon if name == "deas" else 1
     return train_critic(critic_train_config(cfg, dataset, out, horizon, embeddings))
 
