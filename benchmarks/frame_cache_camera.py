@@ -46,7 +46,7 @@ def read_costs(dataset: Path) -> tuple[float, float]:
 
 
 def main() -> None:
-    from deas_vla.recipes.diffusion import write_policy_config
+    from deas_vla.recipes.demo.diffusion import write_policy_config
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=70)

@@ -23,7 +23,7 @@ import argparse
 import os
 import time
 
-from deas_vla.recipes.evaluate import select_methods
+from deas_vla.recipes.methods import select_methods
 from deas_vla.recipes.parallel import ExecutorOptions, Workbench, evaluate_all, measure_ray_overhead
 
 

@@ -31,8 +31,8 @@ _MODULES = [
     "deas_vla.train",
     "deas_vla.finetune",
     "deas_vla.guided",
-    "deas_vla.recipes.demo",
-    "deas_vla.recipes.robocasa",
+    "deas_vla.recipes.demo.cli",
+    "deas_vla.recipes.robocasa.cli",
 ]
 
 

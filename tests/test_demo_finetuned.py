@@ -17,7 +17,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 
 def _cfg(tmp_path: Path, **kw):
-    from deas_vla.recipes.demo_config import DemoConfig
+    from deas_vla.recipes.demo.config import DemoConfig
 
     return DemoConfig(
         policy="diffusion",
@@ -46,7 +46,7 @@ def _cfg(tmp_path: Path, **kw):
 def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     from deas_vla import Critic
     from deas_vla.data.load import load_rollouts
-    from deas_vla.recipes.demo import demo_command, run_demo
+    from deas_vla.recipes.demo.cli import demo_command, run_demo
     from deas_vla.score import read_scores
 
     cfg = _cfg(tmp_path, rounds=2)
@@ -127,7 +127,7 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     import numpy as np
 
     from deas_vla.recipes.robosuite_env import RobosuiteEnv, run_episode
-    from deas_vla.recipes.workbench import SourceRunner
+    from deas_vla.recipes.demo.workbench import SourceRunner
 
     env = RobosuiteEnv(cfg.resolved().env_config())
     runner = SourceRunner(str(run / "policy_awr"), "Lift", 0, critic=str(r2 / "critic_h16"), n=3)

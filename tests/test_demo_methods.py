@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.sim, pytest.mark.lerobot]
 from deas_vla.critic import Critic, CriticConfig  # noqa: E402
 from deas_vla.data.chunks import ChunkBatch  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes.evaluate import (  # noqa: E402
+from deas_vla.recipes.methods import (  # noqa: E402
     ACTOR,
     METHODS,
     Method,
@@ -244,8 +244,8 @@ def test_demo_refuses_bad_options_with_one_error_line(
 
 
 def test_policy_sources_name_the_actor_only_when_a_method_runs_over_it(tmp_path: Path) -> None:
-    from deas_vla.recipes.demo_config import DemoConfig
-    from deas_vla.recipes.workbench import policy_sources
+    from deas_vla.recipes.demo.config import DemoConfig
+    from deas_vla.recipes.demo.workbench import policy_sources
 
     def sources(*methods: str) -> dict[str, str]:
         cfg = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), methods=methods)
@@ -264,8 +264,8 @@ def test_policy_sources_name_the_actor_only_when_a_method_runs_over_it(tmp_path:
 
 
 def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
-    from deas_vla.recipes.demo import demo_command, run_demo
-    from deas_vla.recipes.demo_config import DemoConfig
+    from deas_vla.recipes.demo.cli import demo_command, run_demo
+    from deas_vla.recipes.demo.config import DemoConfig
 
     cfg = DemoConfig(
         quick=True,

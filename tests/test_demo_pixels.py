@@ -49,8 +49,8 @@ def test_pixels_without_an_offscreen_context_is_one_error_line(
 @pytest.mark.skipif(os.environ.get("MUJOCO_GL") not in ("egl", "osmesa"), reason="needs MUJOCO_GL=egl")
 def test_pixel_demo_tiny(tmp_path: Path) -> None:
     from deas_vla import Critic
-    from deas_vla.recipes.demo import run_demo
-    from deas_vla.recipes.demo_config import DemoConfig
+    from deas_vla.recipes.demo.cli import run_demo
+    from deas_vla.recipes.demo.config import DemoConfig
 
     cfg = DemoConfig(
         policy="diffusion",

@@ -1,5 +1,5 @@
-"""The distribution ships adapters/ and recipes/ as deas_vla.adapters / deas_vla.recipes, and the
-core imports nothing heavy."""
+"""Every module's import path is its file's path, the wheel ships them all, and the core imports
+nothing heavy."""
 
 import subprocess
 import sys
@@ -18,6 +18,31 @@ def test_import_deas_vla_loads_no_heavy_optional_module():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def _module_files() -> list[Path]:
+    return sorted((ROOT / "deas_vla").rglob("*.py"))
+
+
+def test_every_module_imports_by_the_path_of_its_file():
+    names = [".".join(p.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__") for p in _module_files()]
+    assert "deas_vla.recipes.demo.cli" in names and "deas_vla.adapters.lerobot" in names
+    code = (
+        "import importlib, sys\n"
+        f"for name in {names!r}:\n"
+        "    module = importlib.import_module(name)\n"
+        "    assert module.__file__ is not None\n"
+        "    print(name, module.__file__)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+    for line, path in zip(out.stdout.splitlines(), _module_files(), strict=True):
+        assert Path(line.split(" ", 1)[1]).resolve() == path.resolve(), line
+
+
+def test_no_package_folder_outside_deas_vla():
+    assert not (ROOT / "adapters").exists() and not (ROOT / "recipes").exists()
+    for folder in {p.parent for p in _module_files()}:
+        assert (folder / "__init__.py").is_file(), f"{folder} is not a package"
 
 
 def test_wheel_contains_adapters_and_recipes_under_deas_vla(tmp_path):
@@ -44,7 +69,8 @@ def test_wheel_contains_adapters_and_recipes_under_deas_vla(tmp_path):
         "deas_vla/adapters/base.py",
         "deas_vla/adapters/lerobot.py",
         "deas_vla/adapters/gr00t.py",
-        "deas_vla/recipes/demo.py",
+        "deas_vla/recipes/demo/cli.py",
+        "deas_vla/recipes/robocasa/cli.py",
         "deas_vla/embeddings/cache.py",
         "deas_vla/data/load.py",
     ):

@@ -16,7 +16,7 @@ ray = pytest.importorskip("ray", reason="ray is not installed: pip install 'deas
 pytest.importorskip("robosuite", reason="the robosuite recipes need the sim extra")
 
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes.evaluate import records_result, select_methods  # noqa: E402
+from deas_vla.recipes.methods import records_result, select_methods  # noqa: E402
 from deas_vla.recipes.parallel import (  # noqa: E402
     ExecutorOptions,
     Workbench,
@@ -102,7 +102,7 @@ def test_options_and_an_address_that_does_not_answer() -> None:
             with ray_session(ExecutorOptions(executor="ray", ray_address="127.0.0.1:1")):
                 pass
     assert time.perf_counter() - t0 < 30
-    code = "import sys, deas_vla, deas_vla.recipes.parallel, deas_vla.recipes.demo; assert 'ray' not in sys.modules"
+    code = "import sys, deas_vla, deas_vla.recipes.parallel, deas_vla.recipes.demo.cli; assert 'ray' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

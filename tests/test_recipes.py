@@ -18,8 +18,8 @@ pytest.importorskip("lerobot")
 pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes import robocasa_policies as rc_policies  # noqa: E402
-from deas_vla.recipes import robocasa_views as rc_views  # noqa: E402
+from deas_vla.recipes.robocasa import policies as rc_policies  # noqa: E402
+from deas_vla.recipes.robocasa import views as rc_views  # noqa: E402
 from deas_vla.recipes.report import format_table, write_report  # noqa: E402
 from deas_vla.recipes.robosuite_env import (  # noqa: E402
     ENV_STATE_KEY,
@@ -355,7 +355,7 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
 
 
 def test_report_flags_a_critic_that_ranks_below_chance() -> None:
-    from deas_vla.recipes.demo import _diagnostic_notes
+    from deas_vla.recipes.demo.cli import _diagnostic_notes
 
     def ev(auc: float) -> dict:
         return {
@@ -375,8 +375,8 @@ def test_report_flags_a_critic_that_ranks_below_chance() -> None:
 def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
     from deas_vla import Critic
     from deas_vla.data.load import load_rollouts
-    from deas_vla.recipes.demo import run_demo
-    from deas_vla.recipes.demo_config import DemoConfig
+    from deas_vla.recipes.demo.cli import run_demo
+    from deas_vla.recipes.demo.config import DemoConfig
 
     cfg = DemoConfig(
         quick=True,
@@ -445,7 +445,7 @@ def test_demo_end_to_end_tiny(tmp_path: Path) -> None:
 
 def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv) -> None:
     from deas_vla.data.load import load_rollouts
-    from deas_vla.recipes.diffusion import DiffusionChunkPolicy, train_policy, write_policy_config
+    from deas_vla.recipes.demo.diffusion import DiffusionChunkPolicy, train_policy, write_policy_config
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, collect, successful_episodes
     from deas_vla.recipes.runners import SamplerRunner
     from deas_vla.sampler import ValueGuidedSampler
@@ -495,7 +495,7 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     from functools import partial
 
     from deas_vla.recipes.parallel import ExecutorOptions, episode_source
-    from deas_vla.recipes.workbench import SourceRunner
+    from deas_vla.recipes.demo.workbench import SourceRunner
 
     short = RobosuiteEnv(EnvConfig(task="Lift", max_steps=12))
     source = SourceRunner(str(path), "Lift", 0)

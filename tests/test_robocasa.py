@@ -17,11 +17,11 @@ pytestmark = [pytest.mark.sim, pytest.mark.lerobot]
 from deas_vla import Critic  # noqa: E402
 from deas_vla.critic import CriticConfig  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes import robocasa as rc  # noqa: E402
-from deas_vla.recipes import robocasa_env as rc_env  # noqa: E402
-from deas_vla.recipes import robocasa_policies as rc_policies  # noqa: E402
-from deas_vla.recipes import robocasa_protocol as rc_protocol  # noqa: E402
-from deas_vla.recipes import robocasa_views as rc_views  # noqa: E402
+from deas_vla.recipes.robocasa import cli as rc  # noqa: E402
+from deas_vla.recipes.robocasa import env as rc_env  # noqa: E402
+from deas_vla.recipes.robocasa import policies as rc_policies  # noqa: E402
+from deas_vla.recipes.robocasa import protocol as rc_protocol  # noqa: E402
+from deas_vla.recipes.robocasa import views as rc_views  # noqa: E402
 from deas_vla.recipes.robosuite_env import STATE_KEY, as_policy_batch, run_episode  # noqa: E402
 from tests.fixtures import robocasa_double as dbl  # noqa: E402
 
@@ -349,7 +349,7 @@ def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_pat
 def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path) -> None:
     """One conversion point: the base policy, DEAS greedy / softmax and the H = 1 baseline all see
     the env's actions (switches in -1 / +1), the ones run_episode records and env.step gets."""
-    from deas_vla.recipes.evaluate import MethodInputs, PolicyHandle, build_runners, select_methods
+    from deas_vla.recipes.methods import MethodInputs, PolicyHandle, build_runners, select_methods
 
     dbl.install(monkeypatch, tmp_path, V10)
     adapter = rc_policies.robocasa_adapter(rc_policies.LoadedPolicy(dbl.Gr00tPolicy(), kind="gr00t"))

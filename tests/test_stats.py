@@ -32,7 +32,7 @@ def test_p_values_print_as_below_one_in_a_thousand_never_as_zero() -> None:
 
 
 def test_rounds_table_prints_small_p_values_as_below_one_in_a_thousand() -> None:
-    from deas_vla.recipes.rounds import summary_table
+    from deas_vla.recipes.demo.rounds import summary_table
     from deas_vla.recipes.stats import MethodResult
 
     seeds = list(range(40))

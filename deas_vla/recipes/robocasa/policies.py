@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from deas_vla.errors import DeasError
-from deas_vla.recipes.robocasa_views import ACTION_PARTS, ENV_VIEW, _adapter_class, groot_view, lerobot_view
+from deas_vla.recipes.robocasa.views import ACTION_PARTS, ENV_VIEW, _adapter_class, groot_view, lerobot_view
 
 
 # ---- policies from the command line ---------------------------------------------------------------------
@@ -109,7 +109,7 @@ def find_modality(loaded: LoadedPolicy, given: str | None) -> tuple[dict[str, An
 
 
 def robocasa_adapter(loaded: LoadedPolicy, modality: str | None = None) -> Any:
-    """``loaded`` in the recipe's vocabulary (:mod:`deas_vla.recipes.robocasa`'s docstring): its
+    """``loaded`` in the recipe's vocabulary (:mod:`deas_vla.recipes.robocasa.cli`'s docstring): its
     view and its adapter, with GR00T's action parts requested in :data:`ACTION_PARTS` order."""
     from deas_vla.adapters.factory import as_adapter
 

@@ -61,9 +61,9 @@ every subcommand except ``tasks`` prints the installation steps and exits with s
 
 This module is the subcommands (``tasks``, ``check``, ``collect``, ``evaluate``) and what each
 evaluation process builds (:func:`robocasa_workbench`); the tasks, scenes and evaluation plan are
-:mod:`deas_vla.recipes.robocasa_protocol`, the observation mapping, policy views and adapter
-:mod:`deas_vla.recipes.robocasa_views`, the env :mod:`deas_vla.recipes.robocasa_env`, and loading the
-policy (and the critics, once per process) :mod:`deas_vla.recipes.robocasa_policies`.
+:mod:`deas_vla.recipes.robocasa.protocol`, the observation mapping, policy views and adapter
+:mod:`deas_vla.recipes.robocasa.views`, the env :mod:`deas_vla.recipes.robocasa.env`, and loading the
+policy (and the critics, once per process) :mod:`deas_vla.recipes.robocasa.policies`.
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ from typing import Any
 
 from deas_vla.config import Command, option
 from deas_vla.recipes.parallel import ExecutorOptions
-from deas_vla.recipes.robocasa_env import (
+from deas_vla.recipes.robocasa.env import (
     CAMERA_SIZE,
     SUCCESS_CHECKS,
     RoboCasaConfig,
@@ -85,8 +85,8 @@ from deas_vla.recipes.robocasa_env import (
     robocasa_status,
     robocasa_version,
 )
-from deas_vla.recipes.robocasa_policies import AdapterChunkPolicy, SpecRunner, _critic, cached_adapter
-from deas_vla.recipes.robocasa_protocol import (
+from deas_vla.recipes.robocasa.policies import AdapterChunkPolicy, SpecRunner, _critic, cached_adapter
+from deas_vla.recipes.robocasa.protocol import (
     PAPER_TASKS,
     TASKS,
     collection_plan,
@@ -97,7 +97,7 @@ from deas_vla.recipes.robocasa_protocol import (
     protocol_text,
     scene_protocol,
 )
-from deas_vla.recipes.robocasa_views import rollout_modality
+from deas_vla.recipes.robocasa.views import rollout_modality
 
 
 # ---- subcommands ---------------------------------------------------------------------------------------
@@ -263,12 +263,12 @@ def success_text(mode: str, every: int) -> str:
 
 def evaluate_robocasa(cfg: EvaluateConfig) -> int:
     """Base vs DEAS (greedy, softmax) [vs an H=1 critic] on the evaluation protocol's scenes and
-    objects; the methods are entries of :data:`deas_vla.recipes.evaluate.METHODS`, and all of them
+    objects; the methods are entries of :data:`deas_vla.recipes.methods.METHODS`, and all of them
     score and execute the env's actions (:class:`RoboCasaPolicyAdapter`). Each scene's episodes run
     through :func:`deas_vla.recipes.parallel.evaluate_all` (``--executor``, ``--workers``)."""
     import torch
 
-    from deas_vla.recipes.evaluate import new_result
+    from deas_vla.recipes.methods import new_result
     from deas_vla.recipes.parallel import evaluate_all
     from deas_vla.recipes.report import format_table, write_report
 
@@ -331,7 +331,7 @@ def evaluate_robocasa(cfg: EvaluateConfig) -> int:
 
 # ---- what each evaluation process builds ---------------------------------------------------------
 def _methods(cfg: EvaluateConfig) -> list[Any]:
-    from deas_vla.recipes.evaluate import select_methods
+    from deas_vla.recipes.methods import select_methods
 
     return select_methods(["base", "deas-greedy", "deas-softmax"] + (["iql-h1"] if cfg.critic_h1 else []))
 
@@ -343,7 +343,7 @@ def _check_every(cfg: EvaluateConfig) -> int:
 def robocasa_workbench(arg: tuple[EvaluateConfig, tuple[int, int] | None]) -> Any:
     """What one evaluation worker runs with: the scene's env and a runner per method (top level, so
     a spawned process or a Ray actor can build it from the command line's config)."""
-    from deas_vla.recipes.evaluate import MethodInputs, PolicyHandle, build_runners
+    from deas_vla.recipes.methods import MethodInputs, PolicyHandle, build_runners
     from deas_vla.recipes.parallel import Workbench
 
     cfg, scene = arg

@@ -99,7 +99,7 @@ METHODS: dict[str, Method] = {
             critic="qc",
             selection="greedy",
             description="best of N actor chunks by a chunk critic whose target bootstraps from the actor's own "
-            "chunks at s_{t+H} (recipes/qc.py)",
+            "chunks at s_{t+H} (deas_vla/recipes/qc.py)",
         ),
         Method(
             "deas",
@@ -252,7 +252,7 @@ def new_result(method: Method, n: int) -> MethodResult:
 @dataclass
 class EpisodeRecord:
     """One evaluation episode of one method: what a table needs of it, and what the evaluation
-    cache (:mod:`deas_vla.recipes.eval_cache`) keeps per seed."""
+    cache (:mod:`deas_vla.recipes.demo.eval_cache`) keeps per seed."""
 
     seed: int
     success: bool

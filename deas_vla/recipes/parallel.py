@@ -56,7 +56,7 @@ import numpy as np
 
 from deas_vla.config import option
 from deas_vla.errors import DeasError, require
-from deas_vla.recipes.evaluate import EpisodeRecord, Method, evaluate_method, records_result, value_traces
+from deas_vla.recipes.methods import EpisodeRecord, Method, evaluate_method, records_result, value_traces
 from deas_vla.recipes.stats import MethodResult
 
 EXECUTORS = ("local", "ray")
@@ -344,7 +344,7 @@ def evaluate_all(
     actors (``executor.executor == "ray"``). Returns the results in ``methods`` order, the V traces
     along the reference method's episodes and their outcomes; identical for every executor and
     worker count. ``on_method(name, records)`` is called as soon as all of one method's seeds are
-    done, with its :class:`~deas_vla.recipes.evaluate.EpisodeRecord` list in seed order (traced
+    done, with its :class:`~deas_vla.recipes.methods.EpisodeRecord` list in seed order (traced
     for the reference only), e.g. to keep them."""
     from tqdm.auto import tqdm
 

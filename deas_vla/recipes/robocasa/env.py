@@ -13,8 +13,8 @@ from typing import Any
 import numpy as np
 
 from deas_vla.errors import DeasError
-from deas_vla.recipes.robocasa_protocol import env_name, horizon, scene_protocol
-from deas_vla.recipes.robocasa_views import (
+from deas_vla.recipes.robocasa.protocol import env_name, horizon, scene_protocol
+from deas_vla.recipes.robocasa.views import (
     ACTION_DIM,
     CAMERAS,
     ENV_VIEW,

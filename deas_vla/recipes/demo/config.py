@@ -2,7 +2,7 @@
 presets, the methods of each setting and the stage folders of a run.
 
 ``DemoConfig.stage_settings`` says what each stage's output depends on, so a rerun with other
-settings redoes exactly the stages they change (:mod:`deas_vla.recipes.stages`).
+settings redoes exactly the stages they change (:mod:`deas_vla.recipes.stage_cache`).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any
 
 from deas_vla.config import option
 from deas_vla.errors import DeasError
-from deas_vla.recipes.evaluate import ACTOR, ALIASES, METHODS, Method, select_methods
+from deas_vla.recipes.methods import ACTOR, ALIASES, METHODS, Method, select_methods
 from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robosuite_env import TASKS, EnvConfig
 

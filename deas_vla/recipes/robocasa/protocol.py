@@ -105,7 +105,7 @@ def object_split(version: str, unseen: bool) -> str:
 
 def scene_protocol(version: str, evaluation: bool) -> list[tuple[tuple[int, int] | None, dict[str, Any]]]:
     """The ``create_env`` scene / object arguments of a collection or an evaluation, one entry per
-    env to create: ``(scene or None, kwargs)`` (:mod:`deas_vla.recipes.robocasa`'s docstring)."""
+    env to create: ``(scene or None, kwargs)`` (:mod:`deas_vla.recipes.robocasa.cli`'s docstring)."""
     if is_v02(version):
         if evaluation:
             return [(s, {"obj_instance_split": "B", "layout_and_style_ids": [s]}) for s in EVAL_SCENES]

@@ -2,7 +2,7 @@
 by name and one runner per method (:func:`build_workbench`, from a picklable :class:`BenchSpec`);
 for collection, the policy's episode runner (:class:`SourceRunner`, pickled as its folders).
 
-Shared by the demo and its rounds (:mod:`deas_vla.recipes.rounds`).
+Shared by the demo and its rounds (:mod:`deas_vla.recipes.demo.rounds`).
 """
 
 from __future__ import annotations
@@ -13,8 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from deas_vla.recipes.demo_config import CRITIC_STAGES, FINETUNED, DemoConfig
-from deas_vla.recipes.evaluate import ACTOR, select_methods
+from deas_vla.recipes.demo.config import CRITIC_STAGES, FINETUNED, DemoConfig
+from deas_vla.recipes.methods import ACTOR, select_methods
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig, RobosuiteEnv
 
 
@@ -36,14 +36,14 @@ class BenchSpec:
 
 
 def policy_handle(source: str, task: str, seed: int) -> Any:
-    """A :class:`~deas_vla.recipes.evaluate.PolicyHandle` of ``scripted`` or a diffusion checkpoint folder."""
-    from deas_vla.recipes.evaluate import PolicyHandle
+    """A :class:`~deas_vla.recipes.methods.PolicyHandle` of ``scripted`` or a diffusion checkpoint folder."""
+    from deas_vla.recipes.methods import PolicyHandle
 
     if source == "scripted":
         from deas_vla.recipes.scripted import ScriptedPolicy
 
         return PolicyHandle(chunk=ScriptedPolicy(task, seed=seed))
-    from deas_vla.recipes.diffusion import DiffusionChunkPolicy
+    from deas_vla.recipes.demo.diffusion import DiffusionChunkPolicy
     from deas_vla.recipes.robosuite_env import lerobot_policy_batch
 
     policy = DiffusionChunkPolicy(source)
@@ -118,7 +118,7 @@ def build_workbench(spec: BenchSpec) -> Any:
     """The env and one runner per method of ``spec`` (run in each evaluation process); V is traced
     with the DEAS critic when ``spec.trace``."""
     from deas_vla import Critic
-    from deas_vla.recipes.evaluate import MethodInputs, build_runners
+    from deas_vla.recipes.methods import MethodInputs, build_runners
     from deas_vla.recipes.parallel import Workbench
 
     env = RobosuiteEnv(spec.env)

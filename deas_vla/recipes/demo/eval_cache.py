@@ -34,7 +34,7 @@ import numpy as np
 
 import deas_vla
 from deas_vla.errors import DeasError
-from deas_vla.recipes.evaluate import EpisodeRecord, Method, policy_name, records_result, select_methods
+from deas_vla.recipes.methods import EpisodeRecord, Method, policy_name, records_result, select_methods
 from deas_vla.recipes.stats import MethodResult
 
 CACHE_DIR = "evaluations"
@@ -90,7 +90,7 @@ def _from_json(seed: str, rec: dict[str, Any]) -> EpisodeRecord:
 
 class EvalCache:
     """Entries ``<folder>/<sha256 of key>.json`` of :func:`evaluate_cached`, for one :class:`BenchSpec`:
-    per method, its :class:`~deas_vla.recipes.evaluate.EpisodeRecord` by seed."""
+    per method, its :class:`~deas_vla.recipes.methods.EpisodeRecord` by seed."""
 
     def __init__(self, folder: Path, spec: Any) -> None:
         self.folder, self.spec = Path(folder), spec
@@ -221,7 +221,7 @@ def evaluate_cached(
     say: Callable[[str], Any] | None = None,
 ) -> tuple[list[MethodResult], list[np.ndarray], list[bool], list[str]]:
     """:func:`~deas_vla.recipes.parallel.evaluate_all` of ``spec.methods`` (a
-    :class:`~deas_vla.recipes.workbench.BenchSpec`) on ``seeds``, running each method only on the
+    :class:`~deas_vla.recipes.demo.workbench.BenchSpec`) on ``seeds``, running each method only on the
     seeds ``folder`` holds no episode of (methods missing the same seeds run together). Returns the
     results in table order, the V traces along the reference method's episodes (when
     ``spec.trace``) and their outcomes, and the names whose every seed was reused; ``say`` is told

@@ -3,11 +3,11 @@
 rollouts of an imperfect base chunk policy -> LeRobot v3.0 dataset -> the critics the chosen
 methods need (DEAS H = 16, an H = 1 critic, a QC critic) -> the fine-tuned policies they need ->
 evaluation on fresh seeds of every method of ``--methods`` (entries of
-:data:`deas_vla.recipes.evaluate.METHODS`) -> table, ``report.md`` and plots.
+:data:`deas_vla.recipes.methods.METHODS`) -> table, ``report.md`` and plots.
 
 Base policies: ``scripted`` (the noisy reach-grasp-lift program of
 :mod:`deas_vla.recipes.scripted`) or ``diffusion``: a LeRobot ``DiffusionPolicy``
-(:mod:`deas_vla.recipes.diffusion`) trained from a fresh config with the library's ``finetune``
+(:mod:`deas_vla.recipes.demo.diffusion`) trained from a fresh config with the library's ``finetune``
 (mode ``bc``) on the BC demos, i.e. the *successful* episodes of scripted rollouts made on their
 own seeds, then rolled out itself to make the critics' data, as a fine-tuned VLA would be. With
 ``diffusion`` the paper's VLA protocol follows: the rollouts are scored by the DEAS critic
@@ -17,20 +17,20 @@ own seeds, then rolled out itself to make the critics' data, as a fine-tuned VLA
 diffusion policy sees one camera + proprioception, and the critics are trained on its frozen
 features (``deas-vla embed --encoder policy:<checkpoint>``). ``--rounds K``: each later round
 collects with the previous round's best 1x-cost policy guided by its critic, retrains the critic
-on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`deas_vla.recipes.rounds`).
+on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`deas_vla.recipes.demo.rounds`).
 
 Every stage writes into ``<output>/<task>-<policy>[-pixels][-quick]/`` and is skipped (or resumed)
-when a rerun finds it done (:mod:`deas_vla.recipes.stages`), so an interrupted demo picks up where
+when a rerun finds it done (:mod:`deas_vla.recipes.stage_cache`), so an interrupted demo picks up where
 it stopped; each method's episodes are kept seed by seed in ``evaluations/`` keyed by the weights
-it ran (:mod:`deas_vla.recipes.eval_cache`), so a rerun evaluates only the methods whose policy or
+it ran (:mod:`deas_vla.recipes.demo.eval_cache`), so a rerun evaluates only the methods whose policy or
 critic changed or that are new, and only the seeds not run before. Seeds: collection, BC demos,
 dev and evaluation use disjoint fixed ranges (:func:`deas_vla.recipes.robosuite_env.seeds`).
 Collection and evaluation run in ``--workers`` processes or Ray actors
 (:mod:`deas_vla.recipes.parallel`).
 
 This module is the order of the stages and the report; the settings and presets are
-:mod:`deas_vla.recipes.demo_config`, the training stages :mod:`deas_vla.recipes.demo_stages`, and
-what each evaluation process builds :mod:`deas_vla.recipes.workbench`.
+:mod:`deas_vla.recipes.demo.config`, the training stages :mod:`deas_vla.recipes.demo.stages`, and
+what each evaluation process builds :mod:`deas_vla.recipes.demo.workbench`.
 """
 
 from __future__ import annotations
@@ -43,8 +43,8 @@ import time
 from typing import Any
 
 from deas_vla.config import Command, command_line
-from deas_vla.recipes.demo_config import CRITIC_LABELS, CRITIC_STAGES, DemoConfig
-from deas_vla.recipes.demo_stages import (
+from deas_vla.recipes.demo.config import CRITIC_LABELS, CRITIC_STAGES, DemoConfig
+from deas_vla.recipes.demo.stages import (
     check_offscreen_gl,
     collect_base,
     collect_stage,
@@ -53,9 +53,9 @@ from deas_vla.recipes.demo_stages import (
     finetune_stages,
     train_stage_critic,
 )
-from deas_vla.recipes.evaluate import ACTOR
+from deas_vla.recipes.methods import ACTOR
 from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
-from deas_vla.recipes.workbench import (
+from deas_vla.recipes.demo.workbench import (
     SourceRunner,
     bench_spec,
     build_workbench,
@@ -69,9 +69,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     import torch
 
-    from deas_vla.recipes.eval_cache import CACHE_DIR, evaluate_cached
+    from deas_vla.recipes.demo.eval_cache import CACHE_DIR, evaluate_cached
     from deas_vla.recipes.report import format_table, write_report
-    from deas_vla.recipes.stages import StageTimer, prepare_stages
+    from deas_vla.recipes.stage_cache import StageTimer, prepare_stages
 
     command = demo_command(cfg)
     cfg = cfg.resolved()
@@ -150,7 +150,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
 
     rounds_out: dict[str, Any] = {}
     if cfg.rounds > 1:
-        from deas_vla.recipes.rounds import run_rounds
+        from deas_vla.recipes.demo.rounds import run_rounds
 
         rounds_out = run_rounds(cfg, env, timer, results, eval_seeds)
 
@@ -169,7 +169,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         f"reward, {cfg.critic_steps} steps x batch {cfg.batch_size}, MLP {cfg.critic_depth}x{cfg.critic_width}",
         "h1": "H=1 critic: the same trainer with H=1",
         "qc": f"QC critic: the same network, data and steps, its target bootstrapping from the max over "
-        f"{cfg.qc_samples} {cfg.actor_name()}-policy chunks at s_(t+H) of the target Q (recipes/qc.py)",
+        f"{cfg.qc_samples} {cfg.actor_name()}-policy chunks at s_(t+H) of the target Q (deas_vla/recipes/qc.py)",
     }
     observed = (
         f"camera {cfg.camera} {cfg.camera_size}x{cfg.camera_size} px + proprioception"

@@ -15,9 +15,9 @@ evaluation seeds), and evaluated alone and guided by the round's DEAS critic. Ro
 4. evaluate the fine-tuned policy alone (1x) and guided by the new critic (Nx) on the same
    evaluation seeds as round 1 (paired with round 1's ``base``).
 
-Every step is a stage of the round's folder (:mod:`deas_vla.recipes.stages`): a rerun reuses what
+Every step is a stage of the round's folder (:mod:`deas_vla.recipes.stage_cache`): a rerun reuses what
 is finished, so an interrupted round resumes from its last finished stage. Evaluations go through
-the run's evaluation cache (:mod:`deas_vla.recipes.eval_cache`): round 1's policy alone is its own
+the run's evaluation cache (:mod:`deas_vla.recipes.demo.eval_cache`): round 1's policy alone is its own
 row of round 1's table, and guided it is ``deas-base`` when that policy is ``base``; neither is run
 again. Writes ``rounds_success.png`` (success per round, both curves, 95% Wilson intervals) and
 ``rounds.json``.
@@ -41,8 +41,8 @@ ROUND_METHODS = ("finetuned", "finetuned-deas")
 
 def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[MethodResult], bool]:
     """``spec.methods`` on ``eval_seeds`` through the run's evaluation cache; whether all were reused."""
-    from deas_vla.recipes.eval_cache import CACHE_DIR, evaluate_cached
-    from deas_vla.recipes.workbench import build_workbench
+    from deas_vla.recipes.demo.eval_cache import CACHE_DIR, evaluate_cached
+    from deas_vla.recipes.demo.workbench import build_workbench
 
     results, _, _, reused = evaluate_cached(
         cfg.run_dir / CACHE_DIR,
@@ -61,7 +61,7 @@ def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[Meth
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
     """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
     from deas_vla.recipes.robosuite_env import seeds
-    from deas_vla.recipes.workbench import bench_spec
+    from deas_vla.recipes.demo.workbench import bench_spec
 
     names = [n for n in ONE_X if n in cfg.methods]
     t0 = time.perf_counter()
@@ -76,14 +76,14 @@ def run_rounds(
     cfg: Any, env: Any, timer: Any, round1: Sequence[MethodResult], eval_seeds: Sequence[int]
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
-    from deas_vla.recipes.demo_config import CRITIC_STAGES
-    from deas_vla.recipes.demo_stages import collect_stage, score_stage, train_stage_critic
-    from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy
+    from deas_vla.recipes.demo.config import CRITIC_STAGES
+    from deas_vla.recipes.demo.stages import collect_stage, score_stage, train_stage_critic
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
     from deas_vla.recipes.report import format_table
     from deas_vla.recipes.robosuite_env import seeds
     from deas_vla.recipes.rollouts import any_success, merged_dataset, successful_episodes
-    from deas_vla.recipes.stages import prepare_stages
-    from deas_vla.recipes.workbench import SourceRunner, bench_spec, policy_sources
+    from deas_vla.recipes.stage_cache import prepare_stages
+    from deas_vla.recipes.demo.workbench import SourceRunner, bench_spec, policy_sources
 
     run = cfg.run_dir
     base = next(r for r in round1 if r.name == "base")

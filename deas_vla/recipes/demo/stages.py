@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from deas_vla.errors import DeasError
-from deas_vla.recipes.demo_config import CRITIC_STAGES, FINETUNED, DemoConfig
+from deas_vla.recipes.demo.config import CRITIC_STAGES, FINETUNED, DemoConfig
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, RobosuiteEnv
 
 
@@ -132,7 +132,7 @@ def collect_stage(
 def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str, Any]) -> None:
     """The diffusion base policy: scripted BC rollouts -> their successful episodes (the BC demos)
     -> ``finetune`` from a fresh config (mode bc)."""
-    from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy, write_policy_config
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy, write_policy_config
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, successful_episodes
     from deas_vla.recipes.scripted import ScriptedPolicy
 
@@ -183,7 +183,7 @@ def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str,
 def finetune_stages(cfg: DemoConfig, timer: Any) -> dict[str, dict[str, Any]]:
     """``bc-all``, ``filtered-bc`` and ``awr`` as the chosen methods need them (each ``finetune``
     from the base checkpoint, on the BC demos + rollouts); returns their ``train_info``."""
-    from deas_vla.recipes.diffusion import TRAIN_INFO, train_policy
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
     from deas_vla.recipes.rollouts import any_success, successful_episodes
 
     run = cfg.run_dir
