@@ -126,8 +126,8 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
 
     import numpy as np
 
-    from deas_vla.recipes.robosuite_env import RobosuiteEnv, run_episode
     from deas_vla.recipes.demo.workbench import SourceRunner
+    from deas_vla.recipes.robosuite_env import RobosuiteEnv, run_episode
 
     env = RobosuiteEnv(cfg.resolved().env_config())
     runner = SourceRunner(str(run / "policy_awr"), "Lift", 0, critic=str(r2 / "critic_h16"), n=3)

@@ -14,9 +14,9 @@ pytest.importorskip("robosuite")
 
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes.demo.eval_cache import EvalCache, evaluate_cached, folder_fingerprint  # noqa: E402
+from deas_vla.recipes.demo.workbench import BenchSpec, build_workbench  # noqa: E402
 from deas_vla.recipes.methods import METHODS  # noqa: E402
 from deas_vla.recipes.robosuite_env import EnvConfig  # noqa: E402
-from deas_vla.recipes.demo.workbench import BenchSpec, build_workbench  # noqa: E402
 from tests.fixtures.tiny_models import lift_critic  # noqa: E402
 
 pytestmark = pytest.mark.sim

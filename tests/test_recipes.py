@@ -18,9 +18,9 @@ pytest.importorskip("lerobot")
 pytestmark = [pytest.mark.sim, pytest.mark.lerobot, pytest.mark.slow]
 
 from deas_vla.errors import DeasError  # noqa: E402
+from deas_vla.recipes.report import format_table, write_report  # noqa: E402
 from deas_vla.recipes.robocasa import policies as rc_policies  # noqa: E402
 from deas_vla.recipes.robocasa import views as rc_views  # noqa: E402
-from deas_vla.recipes.report import format_table, write_report  # noqa: E402
 from deas_vla.recipes.robosuite_env import (  # noqa: E402
     ENV_STATE_KEY,
     STATE_KEY,
@@ -494,8 +494,8 @@ def test_diffusion_base_policy_bc_and_guided(tmp_path: Path, lift: RobosuiteEnv)
     # model would go through shared memory) and gives the episodes this process gives
     from functools import partial
 
-    from deas_vla.recipes.parallel import ExecutorOptions, episode_source
     from deas_vla.recipes.demo.workbench import SourceRunner
+    from deas_vla.recipes.parallel import ExecutorOptions, episode_source
 
     short = RobosuiteEnv(EnvConfig(task="Lift", max_steps=12))
     source = SourceRunner(str(path), "Lift", 0)

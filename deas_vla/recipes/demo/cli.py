@@ -53,8 +53,6 @@ from deas_vla.recipes.demo.stages import (
     finetune_stages,
     train_stage_critic,
 )
-from deas_vla.recipes.methods import ACTOR
-from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
 from deas_vla.recipes.demo.workbench import (
     SourceRunner,
     bench_spec,
@@ -62,6 +60,8 @@ from deas_vla.recipes.demo.workbench import (
     policy_handle,
     policy_sources,
 )
+from deas_vla.recipes.methods import ACTOR
+from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
 
 
 def run_demo(cfg: DemoConfig) -> dict[str, Any]:

@@ -60,8 +60,8 @@ def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[Meth
 
 def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
     """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
-    from deas_vla.recipes.robosuite_env import seeds
     from deas_vla.recipes.demo.workbench import bench_spec
+    from deas_vla.recipes.robosuite_env import seeds
 
     names = [n for n in ONE_X if n in cfg.methods]
     t0 = time.perf_counter()
@@ -77,13 +77,13 @@ def run_rounds(
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
     from deas_vla.recipes.demo.config import CRITIC_STAGES
-    from deas_vla.recipes.demo.stages import collect_stage, score_stage, train_stage_critic
     from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
+    from deas_vla.recipes.demo.stages import collect_stage, score_stage, train_stage_critic
+    from deas_vla.recipes.demo.workbench import SourceRunner, bench_spec, policy_sources
     from deas_vla.recipes.report import format_table
     from deas_vla.recipes.robosuite_env import seeds
     from deas_vla.recipes.rollouts import any_success, merged_dataset, successful_episodes
     from deas_vla.recipes.stage_cache import prepare_stages
-    from deas_vla.recipes.demo.workbench import SourceRunner, bench_spec, policy_sources
 
     run = cfg.run_dir
     base = next(r for r in round1 if r.name == "base")
