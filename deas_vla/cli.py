@@ -31,6 +31,7 @@ _MODULES = [
     "deas_vla.train",
     "deas_vla.finetune",
     "deas_vla.guided",
+    "deas_vla.serve.command",
     "deas_vla.recipes.demo.cli",
     "deas_vla.recipes.robocasa.cli",
 ]
