@@ -1,4 +1,4 @@
-"""Atomic file writes and training checkpoints: safetensors for tensors, JSON for the rest.
+"""Atomic file writes, training checkpoints and the resume scaffold every training command shares.
 
 A checkpoint is a folder ``step-XXXXXXXX`` written under a temporary name and renamed into place,
 so a run killed at any moment leaves either a complete checkpoint or none, and what a killed write
@@ -6,17 +6,24 @@ leaves behind is swept by the next run (:func:`sweep_temporaries`). :func:`load_
 past a damaged newest checkpoint to an older complete one. Files honour the umask, so teammates on
 a shared filesystem can read them. No pickle anywhere: optimiser state is flattened into named
 tensors.
+
+:class:`RunFolder` is a training run's output folder from start to end (``train-critic`` and
+``finetune`` use it): created and proven writable, locked against a second run, checked against
+the saved settings on ``--resume``, swept of temporaries, restored from the newest usable
+checkpoint, checkpointed atomically, and unlocked (with nothing of a failed fresh run left behind).
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
 import os
 import shutil
 import tempfile
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -263,12 +270,14 @@ def check_resume(
     now: dict[str, Any],
     resumable: set[str],
     path_fields: tuple[str, ...] = (),
+    defaults: dict[str, Any] | None = None,
 ) -> None:
     """Refuse a fresh run over checkpoints, a ``--resume`` with nothing to resume, or one with changed settings.
 
     ``now`` is the run's config as a dict, compared with ``out/config_file`` except for the
     ``resumable`` fields; ``path_fields`` (a path or a list of paths) are compared resolved, so
-    ``./data`` and ``data/`` are the same dataset.
+    ``./data`` and ``data/`` are the same dataset. A setting the saved file lacks (it was written
+    before that setting existed) compares as its value in ``defaults``.
     """
     saved_path = out / config_file
     if not resume:
@@ -298,7 +307,201 @@ def check_resume(
                 out_[k] = [str(Path(x).resolve()) if isinstance(x, str) and x else x for x in v]
         return out_
 
-    a, b = comparable(now), comparable(saved)
+    a, b = comparable(now), comparable({**(defaults or {}), **saved})
     diff = sorted(k for k in a if b.get(k) != a[k])
     if diff:
         raise DeasError(f"{saved_path}: --resume with changed settings {diff}; resume with the same settings")
+
+
+# ---- the resume scaffold --------------------------------------------------------------------------
+class OutputLock:
+    """An exclusive ``flock`` on ``<out>/.lock`` for the length of a run; :meth:`release` removes the file.
+
+    The lock dies with its process (a killed run leaves at most a stale file, which locks nothing).
+    ``command`` names the holder in the refusal a second run gets.
+    """
+
+    def __init__(self, out: Path, command: str) -> None:
+        self.path = out / ".lock"
+        for _ in range(10):
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+                os.close(fd)
+                raise DeasError(
+                    f"{out}: another {command} run (pid {holder}) is writing to this folder; "
+                    "wait for it to finish or choose another --output"
+                ) from None
+            try:  # the file we locked may have been removed by the run that just released it
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        else:  # pragma: no cover - ten releases in a row under our feet
+            raise DeasError(f"{out}: cannot lock {self.path} (it keeps being replaced)")
+        self._fd = fd
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
+
+    def release(self) -> None:
+        self.path.unlink(missing_ok=True)
+        fcntl.flock(self._fd, fcntl.LOCK_UN)
+        os.close(self._fd)
+
+
+def prepare_output(out: Path) -> bool:
+    """Create ``out`` and prove it is writable before any data is read; ``True`` when this call created it."""
+    for parent in (out, *out.parents):
+        if parent.exists():
+            if not parent.is_dir():
+                raise DeasError(f"--output {out}: {parent} is a file, not a folder")
+            break
+    created = not out.exists()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        raise DeasError(f"--output {out}: not writable ({exc.strerror or exc})") from exc
+    return created
+
+
+class RunFolder:
+    """The output folder of one resumable training run, from start to end.
+
+    Use::
+
+        with RunFolder(out, "train-critic", "train_config.json", cfg_dict, cfg.resume,
+                       resumable={"steps", "resume", ...}, path_fields=("dataset",),
+                       defaults=defaults_dict, main_process=acc.is_main_process, log=acc.print) as run:
+            ...  # read data, build model + optimiser
+            step = run.resume_from(lambda ckpt: restore(ckpt))  # 0 for a fresh run
+            run.write_config()
+            while step < steps:
+                ...
+                if saving and acc.is_main_process:
+                    run.save(step, {"model": ..., "optimizer": ..., "rng": ...}, {"step": step, ...})
+            with run.writing("the trained critic"):
+                ...  # the final files; an OSError becomes one error naming the intact checkpoint
+
+    Entering (every process checks, the main process writes):
+
+    1. ``out`` is created and proven writable (``--output`` under a file or read-only: one error);
+    2. the main process takes :class:`OutputLock` (a second run on ``out`` is refused);
+    3. :func:`check_resume`: a fresh run over checkpoints, a ``--resume`` with nothing to resume
+       or with settings other than ``out/config_file``'s (except ``resumable``; ``path_fields``
+       compared resolved; keys the saved file lacks take ``defaults``) is refused;
+    4. what a killed write left (``.tmp-step-*``, ``.*.tmp``) is removed and logged.
+
+    Leaving releases the lock and removes ``.lock``, on success and on every error; a failed run
+    that created ``out`` and wrote nothing else removes it too. :attr:`last` is the newest
+    checkpoint written or resumed from (``None`` before the first); ``out/checkpoints`` keeps the
+    newest ``keep``.
+    """
+
+    def __init__(
+        self,
+        out: str | os.PathLike,
+        command: str,
+        config_file: str,
+        config: dict[str, Any],
+        resume: bool,
+        resumable: set[str],
+        path_fields: tuple[str, ...] = (),
+        defaults: dict[str, Any] | None = None,
+        main_process: bool = True,
+        log: Callable[[str], Any] = print,
+        keep: int = 2,
+    ) -> None:
+        self.out = Path(out)
+        self.ckpt_root = self.out / "checkpoints"
+        self.command, self.config_file, self.config = command, config_file, config
+        self.resume, self.resumable, self.path_fields = resume, resumable, path_fields
+        self.defaults, self.main_process, self.log, self.keep = defaults, main_process, log, keep
+        self.last: Path | None = None
+        self._lock: OutputLock | None = None
+        self._created = False
+
+    def __enter__(self) -> RunFolder:
+        if self.main_process:
+            self._created = prepare_output(self.out)
+            self._lock = OutputLock(self.out, self.command)
+        try:
+            check_resume(
+                self.out,
+                self.config_file,
+                self.resume,
+                self.config,
+                self.resumable,
+                self.path_fields,
+                self.defaults,
+            )
+            if self.main_process:
+                for p in sweep_temporaries(self.out, self.ckpt_root):
+                    self.log(f"deas-vla: removed {p}, left by an interrupted write")
+        except BaseException:
+            self.close(failed=True)
+            raise
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        self.close(failed=exc_type is not None)
+
+    def close(self, failed: bool = False) -> None:
+        """Release the lock (removing ``.lock``); after a failure, remove ``out`` if this run made it and it is empty."""
+        if self._lock is None:
+            return
+        self._lock.release()
+        self._lock = None
+        if failed and self._created:
+            with contextlib.suppress(OSError):
+                self.out.rmdir()  # only if empty: whatever the run wrote is kept
+
+    def resume_from(self, restore: Callable[[Path], tuple[dict, dict]]) -> int:
+        """The step to start from: 0 for a fresh run (or a ``--resume`` that finds no checkpoint),
+        else the ``step`` of the newest checkpoint ``restore(path) -> (tensors, state)`` accepts
+        (it loads the weights, optimiser and RNG, raising DeasError for a damaged checkpoint,
+        which is skipped with a warning; see :func:`load_latest`)."""
+        if not self.resume:
+            return 0
+        found = load_latest(self.ckpt_root, restore, warn=self.log)
+        if found is None:
+            return 0
+        self.last, _, state = found
+        step = int(state["step"])
+        self.log(f"deas-vla: resumed from {self.last} at step {step}")
+        return step
+
+    def write_config(self) -> None:
+        """``out/config_file`` (the settings a ``--resume`` is checked against), by the main process."""
+        if self.main_process:
+            atomic_write_json(self.config, self.out / self.config_file)
+
+    def save(self, step: int, tensors: dict[str, dict[str, torch.Tensor]], state: dict[str, Any]) -> Path:
+        """:func:`save_checkpoint` into ``out/checkpoints`` (main process only); a failed write
+        (disk full, ``ulimit -f``) is one DeasError naming the step and the intact previous checkpoint."""
+        try:
+            self.last = save_checkpoint(self.ckpt_root, step, tensors, state, keep=self.keep)
+        except OSError as exc:
+            kept = f"the previous checkpoint {self.last} is intact" if self.last else "no earlier checkpoint exists"
+            raise DeasError(
+                f"{self.ckpt_root}: cannot write the checkpoint of step {step} ({exc.strerror or exc}); {kept}: "
+                "free space and rerun with --resume"
+            ) from exc
+        return self.last
+
+    @contextlib.contextmanager
+    def writing(self, what: str) -> Iterator[None]:
+        """Turn an OSError while writing the run's final files into one DeasError naming ``what``
+        and the checkpoint that is intact."""
+        try:
+            yield
+        except OSError as exc:
+            kept = f"the checkpoint {self.last} is intact" if self.last else "no checkpoint was written"
+            raise DeasError(
+                f"{self.out}: cannot write {what} ({exc.strerror or exc}); {kept}: free space and rerun with --resume"
+            ) from exc

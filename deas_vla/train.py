@@ -15,10 +15,7 @@ last finite checkpoint; a second run on the same ``--output`` is refused while t
 from __future__ import annotations
 
 import dataclasses
-import fcntl
 import math
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,14 +25,11 @@ import numpy as np
 import torch
 
 from deas_vla.checkpoint import (
+    RunFolder,
     atomic_write_json,
-    check_resume,
     load_checkpoint,
-    load_latest,
     optimizer_from_tensors,
     optimizer_to_tensors,
-    save_checkpoint,
-    sweep_temporaries,
 )
 from deas_vla.config import Command, option, to_dict
 from deas_vla.critic import Critic, CriticConfig
@@ -51,6 +45,8 @@ from deas_vla.support import SUPPORT_TYPES, data_centric_support, return_factor,
 
 # |values| the HL-Gauss support may reach: bin widths, sigma and erf arguments stay in float32 range
 _SUPPORT_LIMIT = 1e30
+# the largest --seed: the sampler's torch generator is seeded with seed * 1000 + process, < 2^64
+_MAX_SEED = (2**64 - 1) // 1000 - 1
 
 
 @dataclass
@@ -110,6 +106,7 @@ class TrainConfig(DatasetOptions):
             ("--sigma-ratio", 0 < self.sigma_ratio <= self.num_bins, "must be in (0, num_bins]"),
             ("--target-update", 0 < self.target_update <= 1, "must be in (0, 1]"),
             ("--val-fraction", 0 <= self.val_fraction < 1, "must be in [0, 1)"),
+            ("--seed", 0 <= self.seed <= _MAX_SEED, f"must be in [0, {_MAX_SEED}]"),
             ("--save-every", self.save_every >= 1, "must be >= 1"),
             ("--eval-every", self.eval_every >= 1, "must be >= 1"),
             ("--log-every", self.log_every >= 1, "must be >= 1"),
@@ -140,6 +137,7 @@ class TrainConfig(DatasetOptions):
         return to_dict(self)
 
 
+CONFIG_FILE = "train_config.json"
 # Fields that may differ between a run and its resumption (a moved run folder is fine too).
 _RESUMABLE_CHANGES = {"steps", "resume", "progress", "save_every", "eval_every", "log_every", "output"}
 # Fields holding paths: compared resolved, so `./data` and `data/` are the same dataset.
@@ -265,45 +263,6 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
     )
 
 
-# ---- the output folder --------------------------------------------------------------------------
-class OutputLock:
-    """An exclusive ``flock`` on ``<output>/.lock`` for the length of a run (released when the process ends)."""
-
-    def __init__(self, out: Path) -> None:
-        self.path = out / ".lock"
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(self._fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            os.close(self._fd)
-            raise DeasError(
-                f"{out}: another train-critic run (pid {holder}) is writing to this folder; "
-                "wait for it to finish or choose another --output"
-            ) from None
-        os.ftruncate(self._fd, 0)
-        os.pwrite(self._fd, str(os.getpid()).encode(), 0)
-
-    def release(self) -> None:
-        fcntl.flock(self._fd, fcntl.LOCK_UN)
-        os.close(self._fd)
-
-
-def _writable_output(out: Path) -> None:
-    """Create ``out`` and prove it is writable before any data is read."""
-    for parent in (out, *out.parents):
-        if parent.exists():
-            if not parent.is_dir():
-                raise DeasError(f"--output {out}: {parent} is a file, not a folder")
-            break
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryFile(dir=out):
-            pass
-    except OSError as exc:
-        raise DeasError(f"--output {out}: not writable ({exc.strerror or exc})") from exc
-
-
 # ---- the loop -----------------------------------------------------------------------------------
 def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
     """Train a DEAS critic as configured; returns the folder holding ``config.json`` + ``model.safetensors``.
@@ -313,28 +272,26 @@ def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
     from accelerate import Accelerator
 
     cfg.validate(require_dataset=rollouts is None)
-    out = Path(cfg.output)
     accelerator = Accelerator()
-    lock = None
-    if accelerator.is_main_process:
-        _writable_output(out)
-        lock = OutputLock(out)
-    try:
-        return _train(cfg, out, accelerator, rollouts)
-    finally:
-        if lock is not None:
-            lock.release()
+    with RunFolder(
+        cfg.output,
+        "train-critic",
+        CONFIG_FILE,
+        cfg.to_dict(),
+        cfg.resume,
+        _RESUMABLE_CHANGES,
+        _PATH_FIELDS,
+        defaults=to_dict(TrainConfig()),
+        main_process=accelerator.is_main_process,
+        log=accelerator.print,
+    ) as run:
+        return _train(cfg, run, accelerator, rollouts)
 
 
-def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) -> Path:
+def _train(cfg: TrainConfig, run: RunFolder, accelerator, rollouts: Rollouts | None) -> Path:
     from tqdm.auto import tqdm
 
-    log = accelerator.print
-    ckpt_root = out / "checkpoints"
-    check_resume(out, "train_config.json", cfg.resume, cfg.to_dict(), _RESUMABLE_CHANGES, _PATH_FIELDS)
-    if accelerator.is_main_process:
-        for p in sweep_temporaries(out, ckpt_root):
-            log(f"deas-vla: removed {p}, left by an interrupted write")
+    log, out = accelerator.print, run.out
     data = prepare_data(cfg, rollouts)
     rollouts_from_disk = rollouts is None
     log(
@@ -363,18 +320,8 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         [p for p in learner.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
     )
     generator = torch.Generator().manual_seed(cfg.seed * 1000 + accelerator.process_index)
-    step = 0
-    last_ckpt: Path | None = None
-    if cfg.resume:
-        found = load_latest(
-            ckpt_root, lambda ckpt: _restore(ckpt, learner, optimizer, generator, accelerator), warn=log
-        )
-        if found is not None:
-            last_ckpt, _, state = found
-            step = int(state["step"])
-            log(f"deas-vla: resumed from {last_ckpt} at step {step}")
-    if accelerator.is_main_process:
-        atomic_write_json(cfg.to_dict(), out / "train_config.json")
+    step = run.resume_from(lambda ckpt: _restore(ckpt, learner, optimizer, generator, accelerator))
+    run.write_config()
 
     learner, optimizer = accelerator.prepare(learner, optimizer)
     device = accelerator.device
@@ -406,7 +353,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         saving = step % cfg.save_every == 0 or step == cfg.steps
         evaluating = step % cfg.eval_every == 0 or step == cfg.steps
         if logging or saving or evaluating:
-            _stop_if_diverged(first_bad, params, step, last_ckpt, cfg)
+            _stop_if_diverged(first_bad, params, step, run.last, cfg)
         if logging:
             scalars = {k: float(v) for k, v in stats.items()}
             now = time.perf_counter()  # throughput over the last logging window
@@ -418,7 +365,7 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         if accelerator.is_main_process and evaluating and step != cfg.steps:
             scalars_log.log(step, flat_scalars(_heldout(core.critic, data)))
         if saving:
-            last_ckpt = _save(accelerator, core, optimizer, generator, step, ckpt_root, last_ckpt)
+            _save(accelerator, run, core, optimizer, generator, step)
     bar.close()
     if accelerator.is_main_process:
         ev = _heldout(core.critic, data)
@@ -429,14 +376,9 @@ def _train(cfg: TrainConfig, out: Path, accelerator, rollouts: Rollouts | None) 
         core.critic.config.metadata["heldout"] = {
             k: public[k] for k in ("episodes", "v_start_auroc") if k in public
         }
-        try:
+        with run.writing("the trained critic"):
             core.critic.save_pretrained(out)
             atomic_write_json(public, out / "eval.json")
-        except OSError as exc:
-            raise DeasError(
-                f"{out}: cannot write the trained critic ({exc.strerror or exc}); the checkpoint {last_ckpt} "
-                "is intact: free space and rerun with --resume"
-            ) from exc
         plot = plot_diagnostics(ev, out / "diagnostics.png")
         log(summary_line(public, plot))
         scalars_log.close()
@@ -536,38 +478,25 @@ def _restore(
 
 
 def _save(
-    accelerator,
-    core: Learner,
-    optimizer,
-    generator: torch.Generator,
-    step: int,
-    root: Path,
-    last: Path | None,
-) -> Path | None:
+    accelerator, run: RunFolder, core: Learner, optimizer, generator: torch.Generator, step: int
+) -> None:
+    """Every process's sampler RNG gathered, then one checkpoint written by the main process."""
     states = generator.get_state().unsqueeze(0)
     if accelerator.num_processes > 1:  # NCCL gathers device tensors only
         states = accelerator.gather(states.to(accelerator.device)).cpu()
     if not accelerator.is_main_process:
-        return last
+        return
     opt_tensors, opt_meta = optimizer_to_tensors(optimizer)
-    try:
-        return save_checkpoint(
-            root,
-            step,
-            {
-                "model": core.critic.state_dict(),
-                "target": core.target_q.state_dict(),
-                "optimizer": opt_tensors,
-                "rng": {f"generator.{i}": s for i, s in enumerate(states)},
-            },
-            {"step": step, "optimizer": opt_meta},
-        )
-    except OSError as exc:
-        kept = f"the previous checkpoint {last} is intact" if last else "no earlier checkpoint exists"
-        raise DeasError(
-            f"{root}: cannot write the checkpoint of step {step} ({exc.strerror or exc}); {kept}: "
-            "free space and rerun with --resume"
-        ) from exc
+    run.save(
+        step,
+        {
+            "model": core.critic.state_dict(),
+            "target": core.target_q.state_dict(),
+            "optimizer": opt_tensors,
+            "rng": {f"generator.{i}": s for i, s in enumerate(states)},
+        },
+        {"step": step, "optimizer": opt_meta},
+    )
 
 
 # ---- CLI ----------------------------------------------------------------------------------------
