@@ -481,7 +481,7 @@ class FlowMatchingVLAAdapter(LeRobotAdapter):
 
 
 def make_lerobot_adapter(policy: Any, **kwargs: Any) -> LeRobotAdapter:
-    """The adapter for ``policy.name``: diffusion, act, smolvla / pi0 / pi05, or batch repetition."""
+    """The adapter for ``policy.name``: diffusion, act, smolvla / pi0 / pi05, groot, or batch repetition."""
     name = getattr(policy, "name", None)
     if name == "diffusion":
         return DiffusionAdapter(policy, **kwargs)
@@ -489,4 +489,8 @@ def make_lerobot_adapter(policy: Any, **kwargs: Any) -> LeRobotAdapter:
         return ACTAdapter(policy, **kwargs)
     if name in ("smolvla", "pi0", "pi05"):
         return FlowMatchingVLAAdapter(policy, **kwargs)
+    if name == "groot":
+        from deas_vla.adapters.lerobot_groot import GrootAdapter
+
+        return GrootAdapter(policy, **kwargs)
     return LeRobotAdapter(policy, **kwargs)
