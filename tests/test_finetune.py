@@ -299,7 +299,7 @@ def test_diffusion_from_scratch_then_awr_finetune_reloads_and_predicts(data):
 def test_resume_is_bit_identical_on_cpu(data, monkeypatch):
     from safetensors.torch import load_file
 
-    from deas_vla import finetune as ft
+    from deas_vla.finetune import loop as ft
 
     tmp = data["tmp"]
     kw = dict(
@@ -403,7 +403,7 @@ def test_bad_flags_and_policies_give_one_error_line(data, capsys):
     (tmp / "typeless" / "config.json").write_text(json.dumps({"horizon": 8}))
     base = ["finetune", "--dataset", str(data["rollouts"]), "--no-progress", "--output", str(tmp / "flags")]
     cases = [
-        (["--policy", str(tmp / "not_a_policy")], "no LeRobot config.json"),
+        (["--policy", str(tmp / "not_a_policy")], "config.json: not found (the policy named by --policy"),
         (["--policy-config", str(tmp / "typeless" / "config.json")], 'no "type" field'),
         (["--policy-config", str(data["diffusion"]), "--beta", "0"], "--beta must be > 0"),
         (["--policy-config", str(data["diffusion"]), "--beta", "-1"], "--beta must be > 0"),
@@ -445,7 +445,8 @@ def test_frame_cache_keeps_decoded_video_frames_as_uint8_within_its_budget(tmp_p
     cached item equals a fresh read exactly (images as float32 in [0, 1], everything else as is)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from deas_vla.finetune import FrameSource, _pack_image, _unpack_image
+    from deas_vla.finetune import FrameSource
+    from deas_vla.finetune.data import _pack_image, _unpack_image
     from tests.test_embeddings import FRONT, WRIST, episode_frames, write_camera_dataset
 
     root = write_camera_dataset(tmp_path / "video", episode_frames([4, 5]))

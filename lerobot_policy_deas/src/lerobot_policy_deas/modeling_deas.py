@@ -31,6 +31,7 @@ from lerobot.utils.constants import (
 from deas_vla.critic import Critic
 from deas_vla.errors import DeasError
 from deas_vla.fingerprint import canonical
+from deas_vla.policy_config import read_policy_config
 from deas_vla.sampler import ValueGuidedSampler
 
 from .configuration_deas import DeasConfig
@@ -65,22 +66,15 @@ def base_action_dim(cfg: PreTrainedConfig) -> int | None:
 
 
 def read_base_config(base_dir: Path, where: str) -> PreTrainedConfig:
-    """The base policy's config, after checking the folder and its type (valid types named)."""
-    cfg_file = base_dir / CONFIG_NAME
-    if not cfg_file.is_file():
-        raise DeasError(f"{cfg_file}: not found (the base policy named by base_policy_path in {where})")
-    try:
-        data = json.loads(cfg_file.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DeasError(f"{cfg_file}: not readable JSON ({exc})") from exc
-    kind = data.get("type") if isinstance(data, dict) else None
-    known = sorted(k for k in PreTrainedConfig.get_known_choices() if k != "deas")
-    if kind == "deas":
-        raise DeasError(
-            f"{cfg_file}: the base policy is itself a guided (deas) policy; point at its base instead"
-        )
-    if kind not in known:
-        raise DeasError(f"{cfg_file}: unknown base policy type {kind!r}; valid LeRobot policy types: {known}")
+    """The base policy's config (read by :func:`deas_vla.policy_config.read_policy_config`), after
+    checking its weights and processor files are there."""
+    cfg = read_policy_config(
+        base_dir,
+        f"base_policy_path in {where}",
+        role="base policy",
+        refuse={"deas": "the base policy is itself a guided (deas) policy; point at its base instead"},
+        wrap_parse_errors=False,  # LeRobot's own parse errors are kept as they are
+    )
     for name in (WEIGHTS_NAME, PREPROCESSOR_FILE, POSTPROCESSOR_FILE):
         if not (base_dir / name).is_file():
             hint = (
@@ -89,7 +83,7 @@ def read_base_config(base_dir: Path, where: str) -> PreTrainedConfig:
                 else ""
             )
             raise DeasError(f"{base_dir / name}: not found (the base policy named in {where}){hint}")
-    return PreTrainedConfig.from_pretrained(base_dir)  # LeRobot's own parse errors are kept as they are
+    return cfg
 
 
 def load_base(base_dir: Path, device: str, where: str) -> tuple[PreTrainedPolicy, Any, Any]:
@@ -146,6 +140,55 @@ def check_fit(
             f"{critic_file}: embedding fingerprint {critic_embedding(critic)} differs from the one the guided "
             f"config recorded ({config.critic_embedding}): the critic was replaced"
         )
+    check_input_widths(base_cfg, critic, base_file, critic_file)
+
+
+def _width(feature: Any) -> int:
+    n = 1
+    for d in feature.shape:
+        n *= int(d)
+    return n
+
+
+def check_input_widths(base_cfg: PreTrainedConfig, critic: Critic, base_file: Path, critic_file: Path) -> None:
+    """The critic's state keys and embedding column, where they are input features of the base
+    policy, have the widths the critic was trained on (the sampler reads them from the same
+    observation the base policy gets, flattened per observation)."""
+    c = critic.config
+    inputs = dict(base_cfg.input_features or {})
+    reads = []
+    if c.state_dim:
+        keys = [k.strip() for k in (c.state_key or "").split(",") if k.strip()]
+        reads.append(("state", keys, c.state_dim))
+    fp = c.embedding_fingerprint or {}
+    if c.embedding_dim and fp.get("source") == "column" and fp.get("key"):
+        reads.append(("embedding column", [fp["key"]], c.embedding_dim))
+    for what, keys, want in reads:
+        if not keys or not all(k in inputs for k in keys):
+            continue  # not an input of the base policy: checked on the first observation
+        have = sum(_width(inputs[k]) for k in keys)
+        if have != want:
+            shapes = ", ".join(f"{k} {list(inputs[k].shape)}" for k in keys)
+            raise DeasError(
+                f"{critic_file}: the critic reads the {what} {','.join(keys)!r} as {want} values per "
+                f"observation, but the base policy ({base_file}) takes it as {have} ({shapes}): train the "
+                "critic on the base policy's own inputs"
+            )
+
+
+def _check_json(path: Path) -> None:
+    """A DeasError naming ``path`` unless it is a readable JSON object (LeRobot's own parser
+    reports a file cut short as a bare JSONDecodeError that names no file)."""
+    if not path.is_file():
+        raise DeasError(f"{path}: not found (a guided folder is written by `deas-vla guided`)")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DeasError(
+            f"{path}: not readable JSON ({exc}); write the guided folder again with `deas-vla guided`"
+        ) from exc
+    if not isinstance(data, dict):
+        raise DeasError(f"{path}: expected a JSON object, found {type(data).__name__}")
 
 
 class DeasPolicy(PreTrainedPolicy):
@@ -266,10 +309,7 @@ class DeasPolicy(PreTrainedPolicy):
                 )
             )
         if config is None:
-            if not (root / CONFIG_NAME).is_file():
-                raise DeasError(
-                    f"{root / CONFIG_NAME}: not found (a guided folder is written by `deas-vla guided`)"
-                )
+            _check_json(root / CONFIG_NAME)
             config = PreTrainedConfig.from_pretrained(root)
         if not isinstance(config, DeasConfig):
             raise DeasError(
