@@ -9,6 +9,8 @@ action width, part-wise unapply with binary thresholds, serialising clients.
 
 from __future__ import annotations
 
+import types
+
 import numpy as np
 import pytest
 
@@ -19,7 +21,7 @@ import torch  # noqa: E402
 from deas_vla import Critic, CriticConfig, DeasError, ValueGuidedSampler  # noqa: E402
 from deas_vla.adapters.base import draw_seed  # noqa: E402
 from deas_vla.adapters.factory import as_adapter  # noqa: E402
-from deas_vla.adapters.gr00t import POOLING, Gr00tAdapter, is_gr00t_policy  # noqa: E402
+from deas_vla.adapters.gr00t import POOLING, Gr00tAdapter, is_gr00t_policy, model_device  # noqa: E402
 from tests.fixtures.gr00t_double import (  # noqa: E402
     ACTION_PARTS,
     DATASET_ACTION_ORDER,
@@ -40,6 +42,7 @@ from tests.fixtures.gr00t_double import (  # noqa: E402
 
 POLICY_ORDER = [f"action.{k}" for k in ACTION_PARTS]  # the policy's action_concat_order
 DATASET_PARTS = [[k, ACTION_PARTS[k]] for k in DATASET_ACTION_ORDER]  # meta/modality.json order
+STATE_RECORD = [[k, d] for k, d in STATE_PARTS.items()]  # what a GR00T LeRobot dataset's critic records
 A, S, H = sum(ACTION_PARTS.values()), sum(STATE_PARTS.values()), 8
 
 
@@ -54,6 +57,7 @@ def n16():
 
 
 def make_critic(fingerprint=None, horizon=4, state_dim=S, action_dim=A, metadata=None):
+    """A tiny critic; its metadata records the state parts (``state_parts``) unless ``metadata`` is given."""
     torch.manual_seed(0)
     cfg = CriticConfig(
         embedding_dim=fingerprint["dim"] if fingerprint else 0,
@@ -63,7 +67,7 @@ def make_critic(fingerprint=None, horizon=4, state_dim=S, action_dim=A, metadata
         q_hidden=(32,),
         v_hidden=(16,),
         embedding_fingerprint=fingerprint,
-        metadata=metadata or {},
+        metadata={"state_parts": STATE_RECORD} if metadata is None else metadata,
     )
     return Critic(cfg).eval()
 
@@ -180,7 +184,7 @@ def test_the_callers_observation_is_left_as_it_was(policy):
     for fast in (True, False):
         obs = gr00t_obs(2)
         before = {k: (type(v), np.array(v).copy()) for k, v in obs.items()}
-        adapter = Gr00tAdapter(policy, fast=fast)
+        adapter = Gr00tAdapter(policy, fast=fast, state_keys=list(STATE_PARTS))
         adapter.sample_and_embed(obs, 2) if fast else adapter.sample_chunks(obs, 2)
         adapter.state(obs, "observation.state")
         assert set(obs) == set(before)
@@ -265,7 +269,7 @@ def test_sampler_get_action_and_state_on_unbatched_obs(policy):
 
 # ---- the critic's part order -------------------------------------------------------------------
 def test_parts_are_reordered_into_the_critics_column_order_and_back(policy):
-    critic = make_critic(metadata={"action_parts": DATASET_PARTS})
+    critic = make_critic(metadata={"action_parts": DATASET_PARTS, "state_parts": STATE_RECORD})
     adapter = Gr00tAdapter(policy)
     adapter.bind_critic(critic.config)
     assert adapter.action_keys == DATASET_ACTION_ORDER and adapter.action_dim == A
@@ -316,9 +320,23 @@ def test_state_parts_follow_the_critics_record(policy):
     np.testing.assert_allclose(adapter.state(obs, "observation.state").numpy(), expected)
 
 
+def test_a_state_order_nobody_recorded_is_refused_not_guessed(policy):
+    """A critic trained on HDF5 data (or comma-joined keys) records no state_parts: the 9 state values
+    of another order have the same width, so the modality config's order is never assumed."""
+    sampler = ValueGuidedSampler(policy, make_critic(metadata={}), n=2, generator=0)
+    with pytest.raises(DeasError, match=r"critic records no state_parts .* pass state_keys="):
+        sampler.get_action(gr00t_obs(1))
+    order = ["gripper_qpos", "eef_quat", "eef_pos"]
+    keyed = ValueGuidedSampler(policy, make_critic(metadata={}), n=2, generator=0, state_keys=order)
+    keyed.get_action(gr00t_obs(1))
+    obs = gr00t_obs(1)
+    expected = np.concatenate([obs[f"state.{k}"][:, -1] for k in order], -1)
+    np.testing.assert_allclose(keyed.adapter.state(obs, "observation.state").numpy(), expected)
+
+
 # ---- N1.5 remote -------------------------------------------------------------------------------
 def test_remote_client_makes_one_request_per_decision(policy):
-    client = RobotInferenceClient(policy)
+    client = RobotInferenceClient(policy, encode_video=False)
     adapter = as_adapter(client)
     assert isinstance(adapter, Gr00tAdapter) and not adapter.fast and adapter.chunk_size == H
     assert client.server.requests == ["get_modality_config"]
@@ -336,8 +354,36 @@ def test_remote_client_makes_one_request_per_decision(policy):
         ValueGuidedSampler(client, make_critic(fingerprint=fp))
     with pytest.raises(DeasError, match="no in-process N1.5 model"):
         Gr00tAdapter(client, fast=True)
-    with pytest.raises(DeasError, match=r"encode_video=True\) JPEG-encodes"):
-        Gr00tAdapter(RobotInferenceClient(policy, encode_video=True))
+
+
+def _row(obs, i):
+    """Row ``i`` of a batched N1.5 observation as an unbatched one (``(T, ...)``, a one-item instruction list)."""
+    return {k: v[i].copy() if isinstance(v, np.ndarray) else [v[i]] for k, v in obs.items()}
+
+
+def test_jpeg_client_gets_one_unbatched_request_per_candidate(policy):
+    cv2 = pytest.importorskip("cv2")
+    client = RobotInferenceClient(policy)
+    assert client.encode_video  # later N1.5's default (gr00t/eval/robot.py)
+    with pytest.raises((AttributeError, cv2.error)):  # OpenCV cannot JPEG-encode the 4-D items of a batch
+        client.get_action(gr00t_obs(2))
+    adapter = as_adapter(client)
+    assert adapter.per_candidate and not adapter.fast
+    obs = gr00t_obs(2)
+    before = {k: np.array(v).copy() for k, v in obs.items()}
+    torch.manual_seed(5)
+    chunks = adapter.sample_chunks(obs, 3)
+    assert chunks.shape == (2, 3, H, A) and client.server.requests.count("get_action") == 6
+    assert chunks.std(dim=1).mean() > 1e-3
+    assert all(np.array_equal(np.array(obs[k]), v) for k, v in before.items())  # the client rewrites its dict
+    torch.manual_seed(5)  # the server's own draws: requests row 0 x 3, then row 1
+    for _ in range(3):
+        client.get_action(_row(obs, 0))
+    answer = client.get_action(_row(obs, 1))  # squeezed: (H, d), (H,) for the one-dim parts
+    expected = np.concatenate([np.asarray(answer[k]).reshape(H, -1) for k in POLICY_ORDER], -1)
+    torch.testing.assert_close(chunks[1, 0], torch.from_numpy(expected.astype(np.float32)))
+    sampler = ValueGuidedSampler(client, make_critic(), n=2)
+    assert sampler.get_action(gr00t_obs(None))["action.eef_pos"].shape == (4, 3)
 
 
 def test_external_client_needs_the_part_order_from_somewhere(policy):
@@ -345,7 +391,7 @@ def test_external_client_needs_the_part_order_from_somewhere(policy):
     assert is_gr00t_policy(client)
     with pytest.raises(DeasError, match="order of its action parts is unknown: pass action_keys="):
         Gr00tAdapter(client).sample_chunks(gr00t_obs(1), 2)
-    with pytest.raises(DeasError, match="order of its state parts is unknown: pass state_keys="):
+    with pytest.raises(DeasError, match="order of .*state parts .* is unknown: the critic records no state_parts"):
         Gr00tAdapter(client).state(gr00t_obs(1), "observation.state")
     keyed = Gr00tAdapter(client, action_keys=POLICY_ORDER)
     assert keyed.sample_chunks(gr00t_obs(2), 3).shape == (2, 3, H, A) and client.server.requests == [
@@ -432,3 +478,34 @@ def test_n16_client_and_sim_wrapper(n16):
     action = sampler.get_action(flat)
     assert sorted(action) == sorted(POLICY_ORDER) and action["action.base_motion"].shape == (2, 4, 4)
     assert wrapped.server.requests == ["get_modality_config", "get_action"]
+
+
+class _Stop(Exception):
+    pass
+
+
+def test_the_model_device_is_found_through_the_sim_wrapper(monkeypatch):
+    import deas_vla.adapters.gr00t as gr00t_module
+
+    n16 = Gr00tN16Policy()
+    wrapped = Gr00tSimPolicyWrapper(n16)
+    assert not hasattr(wrapped, "model")  # GR00T's PolicyWrapper keeps the policy, not the model
+    flat = gr00t_obs(2)
+    flat[n16.language_key] = flat.pop(LANGUAGE_KEY)
+    adapter = Gr00tAdapter(wrapped)
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    torch.testing.assert_close(adapter.sample_chunks(flat, 3, g()), adapter.sample_chunks(flat, 3, g()))
+    assert model_device(RobotInferenceClient(make_gr00t_policy(), encode_video=False)) == torch.device("cpu")
+    assert model_device(types.SimpleNamespace(model=torch.nn.Linear(2, 2, device="meta"))).type == "meta"
+    n16.model.to("meta")  # where a GPU would be: the wrapper's model is wrapper.policy.model
+    assert model_device(wrapped) == model_device(n16) == torch.device("meta")
+    seen = []
+
+    def spy(generator, device=None):
+        seen.append(torch.device(device))
+        raise _Stop
+
+    monkeypatch.setattr(gr00t_module, "seeded_global_rng", spy)
+    with pytest.raises(_Stop):
+        Gr00tAdapter(wrapped).sample_chunks(flat, 2, g())
+    assert seen == [torch.device("meta")]  # the sampler's seed reaches the model's device RNG

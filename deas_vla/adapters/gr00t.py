@@ -33,8 +33,12 @@ Paths:
 * one batched call (remote clients, N1.6 / N1.7, ``fast=False``): one ``get_action`` with every row
   of the observation repeated ``N`` times (``b0 b0 .. b1 b1 ..``): one request per decision to a
   server, whose randomness is its own (candidates from a server are not reproducible from the
-  sampler's seed). ``RobotInferenceClient(encode_video=True)`` is refused: it JPEG-encodes along a
-  video's first axis and so only takes unbatched video.
+  sampler's seed). In process, the global RNG is seeded on the model's device (``policy.model``, or
+  ``policy.policy.model`` behind N1.6's ``Gr00tSimPolicyWrapper``): N1.6 draws its noise there.
+* one request per candidate (an N1.5 ``RobotInferenceClient(encode_video=True)``, later N1.5's
+  default): the client JPEG-encodes each item along a video's first axis, so it can only send an
+  unbatched ``(T, H, W, C)`` video; each row goes alone, ``N`` times (``B * N`` requests per
+  decision), as that client's own control loop sends it.
 
 Refused: the official DEAS best-of-N policy (csmile-1006/DEAS-Isaac-GR00T: an action head with an
 ``rl_config``), which draws its own candidates, keeps its own critic's best and returns fewer steps.
@@ -46,9 +50,12 @@ state); without it, in ``action_keys`` / the modality config's ``action`` keys (
 ``action_concat_order``). :meth:`Gr00tAdapter.split_actions` splits by name, so the policy gets
 its parts back whatever the order. A critic whose parts are not the policy's (names or widths) is
 refused naming both. With neither a modality config nor keys nor a critic record (an
-``ExternalRobotInferenceClient``), the order is unknown and refused: pass ``action_keys=`` /
-``state_keys=``. The critic's state is ``obs[critic.config.state_key]`` when present, else the last
-step of the state parts concatenated in that order.
+``ExternalRobotInferenceClient``), the action order is unknown and refused: pass ``action_keys=``.
+The critic's state is ``obs[critic.config.state_key]`` (or its comma-joined keys) when present,
+else the last step of the state parts concatenated in the order of ``state_keys=`` or the critic's
+``state_parts``; with neither (a critic trained on HDF5 data or on comma-joined keys records no
+``state_parts``) the order is unknown and refused, never guessed from the modality config: a 16-dim
+RoboCasa state in another order has the same width.
 
 Embedding (fast path only): the backbone features after the head's own ``vlln`` +
 ``vl_self_attention``, averaged over valid tokens. GR00T left-pads prompts to the longest in a batch
@@ -246,7 +253,7 @@ class Gr00tAdapter(PolicyAdapter):
             or an N1.6 / N1.7 ``Gr00tPolicy`` / ``Gr00tSimPolicyWrapper`` / ``PolicyClient``.
         action_keys, state_keys: the order of the parts the critic reads (with or without the
             ``action.`` / ``state.`` prefix); default: the critic's record (:meth:`bind_critic`), else
-            the modality config's keys.
+            (actions only) the modality config's keys.
         fast: ``None`` picks the fast path when the policy has it; ``False`` makes one batched
             ``get_action`` call instead.
     """
@@ -273,12 +280,7 @@ class Gr00tAdapter(PolicyAdapter):
                 "own critic and returns only that chunk, so there is nothing left to choose from; load the base "
                 "GR00T checkpoint (FlowmatchingActionHead) for ValueGuidedSampler"
             )
-        if getattr(policy, "encode_video", False):
-            raise DeasError(
-                f"{type(policy).__name__}(encode_video=True) JPEG-encodes video along its first axis, so it only "
-                "sends unbatched (T, H, W, C) video, but the N candidates go in one batched request: create it "
-                "with encode_video=False"
-            )
+        self.per_candidate = bool(getattr(policy, "encode_video", False))
         available = self.api == "N1.5" and _has_fast_path(policy)
         if fast and not available:
             raise DeasError(
@@ -288,7 +290,7 @@ class Gr00tAdapter(PolicyAdapter):
         self.fast = available if fast is None else bool(fast)
         self._user_action_keys = list(action_keys) if action_keys else None
         self.action_keys: list[str] | None = self._user_action_keys or self._modality["action"]
-        self.state_keys: list[str] | None = list(state_keys) if state_keys else self._modality["state"]
+        self.state_keys: list[str] | None = list(state_keys) if state_keys else None
         self._action_widths: dict[str, int] | None = None
         self._state_widths: dict[str, int] | None = None
         self._part_keys: list[str] | None = None
@@ -360,6 +362,13 @@ class Gr00tAdapter(PolicyAdapter):
         return [by_name[_strip(k, group)] for k in order]
 
     def _unknown_order(self, group: str) -> str:
+        if group == "state":
+            return (
+                f"the order of {self.name}'s state parts in the critic's state is unknown: the critic records no "
+                "state_parts (critic config metadata; a critic trained on HDF5 data or on comma-joined keys has "
+                "none) and no state_keys= was given, and parts of other orders can have the same width; pass "
+                "state_keys= in the order the critic's state was concatenated"
+            )
         return (
             f"{self.name} has no modality config, so the order of its {group} parts is unknown: pass "
             f"{group}_keys= in the order the critic was trained on"
@@ -490,7 +499,8 @@ class Gr00tAdapter(PolicyAdapter):
 
     # ---- sampling -------------------------------------------------------------------------------
     def _device(self) -> torch.device:
-        return torch.device(getattr(getattr(self.policy, "model", None), "device", None) or "cpu")
+        """Where the in-process model runs (``cpu`` for a remote client): :func:`model_device`."""
+        return model_device(self.policy)
 
     def _autocast(self, device: torch.device) -> Any:
         return torch.autocast(device_type="cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
@@ -526,6 +536,9 @@ class Gr00tAdapter(PolicyAdapter):
             raise DeasError(self._unknown_order("action"))
         batch = self._prepare(obs)
         b, device = batch.rows, self._device()
+        if self.per_candidate:
+            chunks = self._concat(self._one_request_per_candidate(batch, n), b * n)
+            return chunks.reshape(b, n, *chunks.shape[1:]), (self.embed(obs) if want_embedding else None)
         if not self.fast:
             with seeded_global_rng(generator, device):
                 if self.api == "N1.5":
@@ -551,6 +564,29 @@ class Gr00tAdapter(PolicyAdapter):
         chunks = self._concat(self.policy._get_unnormalized_action(normalized_action), rows * n)
         chunks = chunks.reshape(b, n, *chunks.shape[1:])
         return chunks, (embedding.float().cpu() if embedding is not None else None)
+
+    def _one_request_per_candidate(self, batch: _Batch, n: int) -> dict[str, np.ndarray]:
+        """``n`` unbatched requests per row (``b0 b0 .. b1 b1 ..``), answers stacked: ``{part: (B * n, H, d)}``."""
+        answers = []
+        for row in range(batch.rows):
+            one = {
+                k: list(v[row : row + 1]) if k.startswith("annotation.") or v.dtype.kind in "US" else v[row]
+                for k, v in batch.data.items()
+            }
+            for _ in range(n):
+                answer = self.policy.get_action({k: copy.copy(v) for k, v in one.items()})
+                if not isinstance(answer, Mapping):
+                    raise DeasError(
+                        f"{self.name} returned a {type(answer).__name__}, expected a dict of action parts"
+                    )
+                answers.append(answer)
+        out = {}
+        for key in answers[0]:
+            parts = [_array(a[key], f"{self.name}'s action {key!r}") for a in answers]
+            # GR00T squeezes an unbatched answer: (H, d), and (H,) for a one-dimensional part
+            steps = self.chunk_size or (parts[0].shape[0] if parts[0].ndim else 1)
+            out[key] = np.stack([p.reshape(steps, -1) for p in parts])
+        return out
 
     def sample_chunks(self, obs: Any, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
         return self._sample(obs, n, generator, want_embedding=False)[0]
@@ -593,6 +629,38 @@ class Gr00tAdapter(PolicyAdapter):
             "pooling": POOLING,
             "weights": weights_digest(*modules),
         }
+
+
+def inner_model(policy: Any) -> Any:
+    """The in-process model behind ``policy``: ``policy.model`` (N1.5 / N1.6 ``Gr00tPolicy``), else
+    through wrappers' ``.policy`` (N1.6 ``Gr00tSimPolicyWrapper`` keeps it at ``policy.policy.model``);
+    ``None`` for a remote client."""
+    seen: set[int] = set()
+    while policy is not None and id(policy) not in seen:
+        seen.add(id(policy))
+        model = getattr(policy, "model", None)
+        if model is not None:
+            return model
+        policy = getattr(policy, "policy", None)
+    return None
+
+
+def model_device(policy: Any) -> torch.device:
+    """The device of :func:`inner_model`: its ``device`` (GR00T's models report their first
+    parameter's), else its first parameter's or buffer's; ``cpu`` when there is no model."""
+    model = inner_model(policy)
+    if model is None:
+        return torch.device("cpu")
+    try:
+        device = getattr(model, "device", None)
+    except StopIteration:  # GR00T's ``device`` property on a model without parameters
+        device = None
+    if isinstance(device, (torch.device, str)):
+        return torch.device(device)
+    if isinstance(model, torch.nn.Module):
+        for tensor in (*model.parameters(), *model.buffers()):
+            return tensor.device
+    return torch.device("cpu")
 
 
 def make_gr00t_adapter(policy: Any, **kwargs: Any) -> Gr00tAdapter:
