@@ -37,6 +37,8 @@ from deas_vla.errors import DeasError
 from deas_vla.fingerprint import canonical, check_fingerprint
 
 SELECTIONS = ("greedy", "softmax")
+# Candidates per observation: each is a policy forward pass and a (H, A) chunk held in memory.
+MAX_CANDIDATES = 1 << 16
 
 
 @dataclass
@@ -86,6 +88,23 @@ def _seeded(generator: Any) -> torch.Generator | None:
     return torch.Generator().manual_seed(seed)
 
 
+def check_critic_tensors(critic: Critic) -> None:
+    """A DeasError unless every weight and buffer of ``critic`` is float32 and holds data (not on the
+    ``meta`` device): the critic computes in float32 whatever the policy's precision."""
+    tensors = [*critic.parameters(), *critic.buffers()]
+    if any(t.is_meta for t in tensors):
+        raise DeasError(
+            "the critic's weights are on the meta device (no data): load it with "
+            "Critic.from_pretrained(folder, device=...)"
+        )
+    dtypes = sorted({str(t.dtype) for t in tensors if t.is_floating_point()} - {"torch.float32"})
+    if dtypes:
+        raise DeasError(
+            f"the critic's weights are {', '.join(dtypes)}, but it computes in float32 (its inputs are cast to "
+            "float32): pass critic.float(), and keep the policy in its own precision"
+        )
+
+
 class ValueGuidedSampler:
     """Best-of-``n`` (or softmax-of-``n``) action chunks under a DEAS critic.
 
@@ -121,6 +140,11 @@ class ValueGuidedSampler:
         count = as_integer(n)
         if count is None or count < 1:
             raise DeasError(f"n must be an integer >= 1 (candidates per observation), got {n!r}")
+        if count > MAX_CANDIDATES:
+            raise DeasError(
+                f"n = {count} candidates per observation is more than {MAX_CANDIDATES}: each one is a policy "
+                "sample held in memory with the others; use a smaller n"
+            )
         if not isinstance(selection, str) or selection not in SELECTIONS:
             raise DeasError(f"selection must be one of {list(SELECTIONS)}, got {selection!r}")
         temperature = _temperature(temperature)
@@ -128,6 +152,7 @@ class ValueGuidedSampler:
             raise DeasError(f"softmax selection needs a finite temperature > 0, got {temperature}")
         if not isinstance(critic, Critic):
             raise DeasError(f"critic must be a deas_vla.Critic, got {type(critic).__name__}")
+        check_critic_tensors(critic)
         self.critic = critic.eval()
         self.adapter: PolicyAdapter = as_adapter(policy, **adapter_kwargs)
         self.adapter.bind_critic(critic.config)
@@ -297,6 +322,7 @@ class ValueGuidedSampler:
         else:
             emb = torch.zeros(b, 0)
         state = self._state(obs, b)
+        check_critic_tensors(self.critic)  # cast after the sampler was built
         if self.n > 1 and not self._warned_identical:
             spread = (candidates - candidates[:, :1]).abs().amax()
             if spread <= 1e-6 * max(1.0, float(candidates.abs().amax())):

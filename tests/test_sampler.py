@@ -460,3 +460,35 @@ def test_several_state_keys_are_concatenated_in_training_order():
     torch.testing.assert_close(res.scores, critic.score(None, state, res.candidates))
     with pytest.raises(DeasError, match=r"no key\(s\) \['gripper'\]"):
         ValueGuidedSampler(noisy_policy(), critic, n=3).sample({"observation.state": torch.randn(2, P - 2)})
+
+
+# ---- what would otherwise end in a traceback (issue 31) -----------------------------------------------
+def test_an_n_no_machine_can_hold_is_refused_before_sampling():
+    calls = []
+
+    def policy(obs, n):
+        calls.append(n)
+        return torch.randn(obs["observation.state"].shape[0], n, H, A)
+
+    with pytest.raises(DeasError, match=r"n = 1000000000000 candidates per observation is more than 65536"):
+        ValueGuidedSampler(policy, make_critic(), n=10**12)
+    assert calls == []
+    ValueGuidedSampler(policy, make_critic(), n=1 << 16)  # the limit itself is accepted
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float64, torch.float16])
+def test_a_critic_cast_to_another_precision_is_refused_with_what_to_do(dtype):
+    with pytest.raises(DeasError, match=rf"the critic's weights are {dtype}, .*pass critic.float\(\)"):
+        ValueGuidedSampler(noisy_policy(), make_critic().to(dtype), n=4)
+    # cast after the sampler was built: refused at the next decision, not an "expected scalar type" error
+    sampler = ValueGuidedSampler(noisy_policy(), make_critic(), n=4)
+    sampler.critic.to(dtype)
+    with pytest.raises(DeasError, match=rf"the critic's weights are {dtype}"):
+        sampler.sample(obs_batch(2))
+    sampler.critic.float()
+    assert sampler.sample(obs_batch(2)).chunk.shape == (2, H, A)
+
+
+def test_a_critic_on_the_meta_device_is_refused():
+    with pytest.raises(DeasError, match="on the meta device"):
+        ValueGuidedSampler(noisy_policy(), make_critic().to("meta"), n=4)
