@@ -28,23 +28,11 @@ from tests.test_finetune import write_dataset, write_scores  # noqa: E402
 
 
 def diffusion_config(folder: Path) -> Path:
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
+    """The demo's small diffusion preset, saved as LeRobot's ``config.json`` in ``folder``."""
+    from deas_vla.recipes.demo.diffusion import tiny_diffusion_config
 
-    cfg = DiffusionConfig(
-        n_obs_steps=1,
-        horizon=16,
-        n_action_steps=16,
-        drop_n_last_frames=0,
-        down_dims=(32, 64, 128),
-        diffusion_step_embed_dim=32,
-        noise_scheduler_type="DDIM",
-        num_train_timesteps=100,
-        num_inference_steps=10,
-        pretrained_backbone_weights=None,
-        device="cpu",
-    )
     folder.mkdir(parents=True, exist_ok=True)
-    cfg._save_pretrained(folder)
+    tiny_diffusion_config(horizon=16)._save_pretrained(folder)
     return folder / "config.json"
 
 

@@ -230,6 +230,15 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
         (["--policy", "diffusion", "--finetune-steps", "0"], "error: --finetune-steps must be >= 1, got 0"),
         (["--qc-samples", "0"], "error: --qc-samples must be >= 1, got 0"),
         (["--expectile", "1"], "error: --expectile must be in (0, 1), got 1.0"),
+        (["--max-steps", "-5"], "error: --max-steps must be > --horizon (16)"),
+        (["--max-steps", "16"], "error: --max-steps must be > --horizon (16)"),
+        (["--horizon", "0"], "error: --horizon must be >= 1, got 0"),
+        (["--batch-size", "0"], "error: --batch-size must be >= 1, got 0"),
+        (["--critic-seed", "-1"], "error: --critic-seed must be >= 0, got -1"),
+        (["--seed", "-1"], "error: --seed must be >= 0, got -1"),
+        (["--temperature", "-1"], "error: --temperature must be a finite number > 0, got -1.0"),
+        (["--critic-width", "0"], "error: --critic-width must be >= 1, got 0"),
+        (["--policy", "diffusion", "--horizon", "12"], "error: --horizon 12: the diffusion base policy's U-Net"),
     ],
 )
 def test_demo_refuses_bad_options_with_one_error_line(
@@ -241,6 +250,21 @@ def test_demo_refuses_bad_options_with_one_error_line(
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith(message), err
     assert not any(tmp_path.iterdir())  # refused before any work
+
+
+def test_a_bad_flag_leaves_an_existing_run_untouched(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from deas_vla.cli import main
+
+    run = tmp_path / "Lift-scripted-quick"
+    for name in ("critic_h1", "critic_qc", "rollouts"):
+        (run / name).mkdir(parents=True)
+        (run / name / "model.safetensors").write_bytes(b"kept")
+    (run / "stages.json").write_text(json.dumps({"critic_h1": {"max_steps": None}}))
+    before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    for bad in (["--max-steps", "-5"], ["--temperature", "-1"], ["--batch-size", "0"]):
+        assert main(["demo", "--quick", "--output", str(tmp_path), *bad]) == 2
+        assert capsys.readouterr().err.startswith("error: ")
+    assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
 
 
 def test_policy_sources_name_the_actor_only_when_a_method_runs_over_it(tmp_path: Path) -> None:
@@ -287,7 +311,7 @@ def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
     out = run_demo(cfg)
     run = out["run_dir"]
     assert (run / "critic_qc" / "model.safetensors").is_file() and (
-        run / "critic_qc" / "policy_chunks.npy"
+        run / "critic_qc" / "policy_chunks.safetensors"
     ).is_file()
     assert not (run / "critic_h16").exists() and not (run / "critic_h1").exists()
     rec = json.loads((run / "results.json").read_text())
@@ -298,17 +322,17 @@ def test_demo_methods_trains_only_the_critics_they_use(tmp_path: Path) -> None:
     assert lines[1].split()[-2:] == ["len", "cost"] and lines[-1].endswith("3x")
     assert "QC critic" in (run / "report.md").read_text()
     # the chunk table is reused by a rerun that retrains the critic
-    stamp = (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns
+    stamp = (run / "critic_qc" / "policy_chunks.safetensors").stat().st_mtime_ns
     (run / "critic_qc" / "eval.json").unlink()
     run_demo(cfg)
-    assert (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns == stamp
+    assert (run / "critic_qc" / "policy_chunks.safetensors").stat().st_mtime_ns == stamp
     # --critic-seed: its own value as --seed changes nothing; another retrains the critic (and its
     # chunk table) under that seed on the same rollouts
     rollouts = (run / "rollouts" / "meta" / "info.json").stat().st_mtime_ns
     weights = (run / "critic_qc" / "model.safetensors").read_bytes()
     cfg.critic_seed = 0
     run_demo(cfg)
-    assert (run / "critic_qc" / "policy_chunks.npy").stat().st_mtime_ns == stamp
+    assert (run / "critic_qc" / "policy_chunks.safetensors").stat().st_mtime_ns == stamp
     assert (run / "critic_qc" / "model.safetensors").read_bytes() == weights
     cfg.critic_seed = 1
     assert "--critic-seed 1" in demo_command(cfg)

@@ -354,22 +354,38 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
         comparisons([results[0], MethodResult("x", [1], [True], [3])])
 
 
-def test_report_flags_a_critic_that_ranks_below_chance() -> None:
-    from deas_vla.recipes.demo.cli import _diagnostic_notes
+def test_report_gives_only_the_verdict_the_auroc_interval_supports(tmp_path: Path) -> None:
+    from deas_vla.checkpoint import atomic_write_json
+    from deas_vla.recipes.demo.cli import _diagnostic_notes, read_heldout
 
-    def ev(auc: float) -> dict:
-        return {
-            "v_start_auroc": auc,
-            "episodes": 10,
-            "success_rate": 0.3,
-            "q_calibration": {"pearson": 0.1, "mae": 10.5},
-            "support": [-54.8, 0.0],
-        }
+    def ev(auc: float, interval: list | None, pearson: float = 0.1) -> dict:
+        atomic_write_json(
+            {
+                "v_start_auroc": auc,
+                "v_start_auroc_interval": interval,
+                "v_auroc_by_step": {"16": {"auroc": 0.81, "interval": [0.62, 0.92], "episodes": 9}},
+                "episodes": 10,
+                "success_rate": 0.3,
+                "q_calibration": {"pearson": pearson, "mae": 10.5},
+                "q_return_spearman": float("nan"),
+                "support": [-54.8, 0.0],
+            },
+            tmp_path / "eval.json",
+        )
+        return read_heldout(tmp_path)  # NaN comes back as null
 
-    good, bad, undefined = (_diagnostic_notes([], {"deas": ev(auc)})[0] for auc in (0.8, 0.143, float("nan")))
-    assert "10 held-out collection episodes (3 successful)" in good and "AUROC 0.800" in good
-    assert "Below chance" not in good and "Below chance" not in undefined
-    assert "AUROC 0.143" in bad and "Below chance" in bad and "--episodes" in bad
+    def note(*args) -> str:
+        return _diagnostic_notes([], {"deas": ev(*args)})[0]
+
+    good = note(0.8, [0.55, 0.93])
+    assert "10 held-out collection episodes (3 successful)" in good and "AUROC 0.800 [0.55, 0.93]" in good
+    assert "V(s_16) 0.810 [0.62, 0.92] (9 running)" in good and "Spearman n/a" in good
+    unsure = note(0.143, [0.03, 0.52])  # below 0.5, but the interval holds chance: no verdict
+    assert "Below chance" not in unsure and "cannot tell" in unsure
+    bad = note(0.05, [0.01, 0.31])
+    assert "AUROC 0.050 [0.01, 0.31]" in bad and "Below chance" in bad and "--episodes" in bad
+    undefined = note(float("nan"), None, float("nan"))  # one outcome only: null in eval.json
+    assert "AUROC n/a" in undefined and "Pearson n/a" in undefined and "Below chance" not in undefined
 
 
 def test_demo_end_to_end_tiny(tmp_path: Path) -> None:

@@ -100,8 +100,12 @@ def episode_frames(ep: Episode, keys: Iterable[str] | None = None) -> Iterator[d
 
 
 def _read_collection(root: Path) -> dict[str, Any] | None:
+    from deas_vla.recipes.stage_cache import read_json
+
     path = root / "meta" / COLLECTION_FILE
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    return read_json(path, "the record of the collected episodes", f"delete {root} to collect it again")
 
 
 def _files(root: Path) -> list[str]:
@@ -162,6 +166,12 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def collected_episodes(root: str | Path) -> int:
+    """How many episodes the collection at ``root`` has committed (0 where there is none)."""
+    record = _read_collection(Path(root)) if Path(root).is_dir() else None
+    return len(record["seeds"]) if record else 0
 
 
 def _total_episodes(root: Path) -> int | None:

@@ -1,7 +1,7 @@
 """``deas-vla demo``: the whole loop on a real robosuite task, on a laptop CPU.
 
 rollouts of an imperfect base chunk policy -> LeRobot v3.0 dataset -> the critics the chosen
-methods need (DEAS H = 16, an H = 1 critic, a QC critic) -> the fine-tuned policies they need ->
+methods need (DEAS with H = --horizon, an H = 1 critic, a QC critic) -> the fine-tuned policies they need ->
 evaluation on fresh seeds of every method of ``--methods`` (entries of
 :data:`deas_vla.recipes.methods.METHODS`) -> table, ``report.md`` and plots.
 
@@ -28,8 +28,8 @@ dev and evaluation use disjoint fixed ranges (:func:`deas_vla.recipes.robosuite_
 Collection and evaluation run in ``--workers`` processes or Ray actors
 (:mod:`deas_vla.recipes.parallel`).
 
-This module is the order of the stages and the report; the settings and presets are
-:mod:`deas_vla.recipes.demo.config`, the training stages :mod:`deas_vla.recipes.demo.stages`, and
+This module runs the stages (the records of :mod:`deas_vla.recipes.demo.stages`, in order), the
+evaluation and the report; the settings and presets are :mod:`deas_vla.recipes.demo.config`, and
 what each evaluation process builds :mod:`deas_vla.recipes.demo.workbench`.
 """
 
@@ -40,27 +40,23 @@ import json
 import os
 import platform
 import time
+from pathlib import Path
 from typing import Any
 
 from deas_vla.config import Command, command_line
-from deas_vla.recipes.demo.config import CRITIC_LABELS, CRITIC_STAGES, DemoConfig
+from deas_vla.diagnostics import fmt, fmt_interval, metric
+from deas_vla.recipes.demo.config import DemoConfig
+from deas_vla.recipes.demo.diffusion import DOWN_DIMS
 from deas_vla.recipes.demo.stages import (
+    CRITICS,
+    STAGES,
+    DemoRun,
     check_offscreen_gl,
-    collect_base,
-    collect_stage,
-    critic_done,
-    embed_stage,
-    finetune_stages,
-    train_stage_critic,
+    critic_dir,
+    renamed_folders,
+    run_stages,
 )
-from deas_vla.recipes.demo.workbench import (
-    SourceRunner,
-    bench_spec,
-    build_workbench,
-    policy_handle,
-    policy_sources,
-)
-from deas_vla.recipes.methods import ACTOR
+from deas_vla.recipes.demo.workbench import bench_spec, build_workbench
 from deas_vla.recipes.robosuite_env import RobosuiteEnv, seeds
 
 
@@ -79,62 +75,16 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         check_offscreen_gl()
     methods = cfg.method_entries()
     torch.set_num_threads(cfg.threads)
-    run = cfg.run_dir
-    prepare_stages(run, cfg.stage_settings())
-    (run / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
-    timer = StageTimer(run, say=print if cfg.progress else (lambda *a, **k: None))
-    env = RobosuiteEnv(cfg.env_config())
-
-    bc_info: dict[str, Any] = {}
-    if cfg.policy == "diffusion":
-        collect_base(cfg, env, timer, bc_info)
-
-    t0 = time.perf_counter()
-    data = run / "rollouts"
-    runner = SourceRunner(policy_sources(cfg)["base"], cfg.task, cfg.seed)
-    col = collect_stage(
-        cfg,
-        env,
-        runner,
-        data,
-        cfg.episodes,
-        split="collect",
-        policy_name=cfg.policy,
-        desc=f"collect rollouts ({cfg.policy})",
-    )
-    timer.done("collect rollouts", t0, reused=col.resumed_from >= cfg.episodes)
-
-    embeddings = None
-    if cfg.pixels:
-        t0 = time.perf_counter()
-        reused = (run / "embeddings" / "meta.json").is_file()
-        embeddings = embed_stage(cfg, data, run / "diffusion_policy", run / "embeddings")
-        timer.done("embed rollouts (policy features)", t0, reused=reused)
-
-    stage_names = {
-        "deas": f"train DEAS critic (H={cfg.horizon})",
-        "h1": "train H=1 critic",
-        "qc": "train QC critic",
-    }
-    for name in [c for c in cfg.critics_needed() if c != "qc"]:
-        t0 = time.perf_counter()
-        reused = critic_done(run / CRITIC_STAGES[name])
-        train_stage_critic(cfg, data, name, embeddings=embeddings)
-        timer.done(stage_names[name], t0, reused)
-    ft_info = finetune_stages(cfg, timer) if cfg.fine_tunes else {}
-    if "qc" in cfg.critics_needed():
-        t0 = time.perf_counter()
-        reused = critic_done(run / CRITIC_STAGES["qc"])
-        actor = policy_handle(
-            policy_sources(cfg)[ACTOR if cfg.fine_tunes else "base"], cfg.task, cfg.seed
-        ).chunk
-        train_stage_critic(cfg, data, "qc", actor)
-        timer.done(stage_names["qc"], t0, reused)
+    run = DemoRun(cfg, RobosuiteEnv(cfg.env_config()))
+    prepare_stages(run.dir, cfg.stage_settings(), renamed=renamed_folders(cfg))
+    (run.dir / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
+    timer = StageTimer(run.dir, say=print if cfg.progress else (lambda *a, **k: None))
+    run_stages(run, timer)
 
     eval_seeds = seeds(cfg.eval_split, cfg.eval_episodes, cfg.task)
     t0 = time.perf_counter()
     results, traces, trace_success, reused = evaluate_cached(
-        run / CACHE_DIR,
+        run.dir / CACHE_DIR,
         build_workbench,
         bench_spec(cfg),
         eval_seeds,
@@ -145,75 +95,21 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         say=lambda msg: timer.say(f"[demo] {msg}"),
     )
     if reused and len(reused) < len(methods):
-        timer.say(f"[demo] evaluate: {', '.join(reused)} reused from {run / CACHE_DIR}")
+        timer.say(f"[demo] evaluate: {', '.join(reused)} reused from {run.dir / CACHE_DIR}")
     timer.done("evaluate", t0, reused=len(reused) == len(methods))
 
     rounds_out: dict[str, Any] = {}
     if cfg.rounds > 1:
         from deas_vla.recipes.demo.rounds import run_rounds
 
-        rounds_out = run_rounds(cfg, env, timer, results, eval_seeds)
+        rounds_out = run_rounds(cfg, run.env, timer, results, eval_seeds)
 
-    heldout = {
-        name: json.loads((run / CRITIC_STAGES[name] / "eval.json").read_text())
-        for name in cfg.critics_needed()
-    }
-    timings = timer.total()
-    critic_input = (
-        f"the base policy's frozen features (policy:{run / 'diffusion_policy'}, global conditioning)"
-        if cfg.pixels
-        else "the object poses (observation.environment_state)"
-    )
-    critic_lines = {
-        "deas": f"DEAS H={cfg.horizon} on {critic_input}, gamma1=0.9, gamma2=0.99, expectile {cfg.expectile}, per-step cost "
-        f"reward, {cfg.critic_steps} steps x batch {cfg.batch_size}, MLP {cfg.critic_depth}x{cfg.critic_width}",
-        "h1": "H=1 critic: the same trainer with H=1",
-        "qc": f"QC critic: the same network, data and steps, its target bootstrapping from the max over "
-        f"{cfg.qc_samples} {cfg.actor_name()}-policy chunks at s_(t+H) of the target Q (deas_vla/recipes/qc.py)",
-    }
-    observed = (
-        f"camera {cfg.camera} {cfg.camera_size}x{cfg.camera_size} px + proprioception"
-        if cfg.pixels
-        else "proprioception + object poses"
-    )
-    meta = {
-        "title": f"deas-vla demo: {cfg.task}, {cfg.policy} base policy"
-        + (", pixels" if cfg.pixels else "")
-        + (" (quick)" if cfg.quick else ""),
-        "command": f"`{command}`",
-        "environment": f"robosuite {cfg.task} (Panda, OSC pose, 20 Hz), time limit {env.time_limit} steps; "
-        f"the policy sees {observed}",
-        "data": f"{cfg.episodes} rollouts of the base policy on collection seeds, success rate "
-        f"{col.success_rate:.1%}",
-        "critic": "; ".join(critic_lines[c] for c in cfg.critics_needed()) or "none",
-        "methods": "; ".join(f"{m.name} ({m.cost(cfg.n)}x): {m.description}" for m in methods),
-        "selection": f"N={cfg.n} candidates per decision; softmax temperature {cfg.temperature}; whole chunk "
-        f"executed; the RL methods' actor: {cfg.actor_name()}",
-        "evaluation": f"{cfg.eval_episodes} episodes per method on {cfg.eval_split} seeds {eval_seeds[0]}..{eval_seeds[-1]} "
-        "(disjoint from collection, BC and dev seeds; the same seeds for every method)",
-        "wall time": ", ".join(f"{k} {v}" for k, v in timings.items()),
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads {cfg.threads}, "
-        f"{cfg.workers} collection and evaluation processes",
-    }
-    if bc_info:
-        meta["diffusion base policy"] = (
-            "LeRobot DiffusionPolicy (DDIM 10 steps, U-Net 32/64/128"
-            + (", ResNet-18 from random weights, group norm" if cfg.pixels else "")
-            + f") trained from a fresh config by `finetune` (mode bc) for {bc_info['steps']} steps on the BC demos: "
-            f"the {bc_info['demos']} successful episodes ({bc_info['frames']} frames) of {cfg.bc_episodes} scripted "
-            f"rollouts on BC seeds"
-        )
-    if ft_info:
-        meta["fine-tuned policies"] = "; ".join(
-            f"{name}: `finetune` from the base checkpoint, {i['steps']} steps at lr {cfg.finetune_lr}, mode {i['mode']}, "
-            f"{i['frames']} frames (BC demos + {'successful ' if name == 'filtered-bc' else ''}rollouts), "
-            f"weights ESS {100 * (i['ess_fraction'] or 0):.0f}%"
-            for name, i in ft_info.items()
-        )
+    heldout = {name: read_heldout(critic_dir(cfg, name)) for name in cfg.critics_needed()}
+    meta = report_meta(run, command, eval_seeds, timer.total())
     notes = _diagnostic_notes(results, heldout)
-    paths = write_report(run, results, meta, traces, trace_success, notes)
+    paths = write_report(run.dir, results, meta, traces, trace_success, notes)
     table = format_table(results, title=meta["title"])
-    out = {"paths": paths, "table": table, "timings": timings, "results": results, "run_dir": run}
+    out = {"paths": paths, "table": table, "timings": timer.timings, "results": results, "run_dir": run.dir}
     if rounds_out:
         report = paths["report"]
         report.write_text(report.read_text() + "\n" + rounds_out["markdown"])
@@ -223,30 +119,161 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     return out
 
 
+def read_heldout(folder: Path) -> dict[str, Any]:
+    """The held-out diagnostics ``eval.json`` of the critic in ``folder``."""
+    from deas_vla.recipes.stage_cache import read_json
+
+    return read_json(
+        folder / "eval.json", "the critic's held-out diagnostics", f"delete {folder} to train the critic again"
+    )
+
+
+def critic_line(run: DemoRun, name: str) -> str:
+    """What the report says of the critic kind ``name``: the settings it was trained with, read
+    from its ``train_config.json``."""
+    from deas_vla.recipes.stage_cache import read_json
+
+    cfg, kind = run.cfg, CRITICS[name]
+    folder = critic_dir(cfg, name)
+    tc = read_json(
+        folder / "train_config.json", "the critic's training settings", f"delete {folder} to train it again"
+    )
+    widths = tc["q_hidden"]
+    trained = f"{tc['steps']} steps x batch {tc['batch_size']}, MLP {len(widths)}x{widths[0]}"
+    if kind.target == "qc":
+        config = read_json(folder / "config.json", "the critic's config", f"delete {folder} to train it again")
+        chunks = (config.get("metadata") or {}).get("qc_policy_chunks")
+        return (
+            f"{kind.label} H={tc['horizon']}: the same network, data and steps, its target bootstrapping from "
+            f"the max over {chunks} {cfg.actor_name()}-policy chunks at s_(t+H) of the target Q "
+            f"(deas_vla/recipes/qc.py), {trained}"
+        )
+    critic_input = (
+        f"the base policy's frozen features (policy:{run.dir / 'diffusion_policy'}, global conditioning)"
+        if cfg.pixels
+        else "the object poses (observation.environment_state)"
+    )
+    reward = str(read_heldout(folder).get("reward") or tc["reward"]).split(":")[0]
+    return (
+        f"{kind.label} H={tc['horizon']} on {critic_input}, gamma1={tc['gamma1']}, gamma2={tc['gamma2']}, "
+        f"expectile {tc['expectile']}, {reward} reward, {trained}"
+    )
+
+
+def report_meta(run: DemoRun, command: str, eval_seeds: list[int], timings: dict[str, str]) -> dict[str, str]:
+    """The report's header lines, from the settings and what the stages made."""
+    cfg, env = run.cfg, run.env
+    col = run.made["rollouts"]
+    observed = (
+        f"camera {cfg.camera} {cfg.camera_size}x{cfg.camera_size} px + proprioception"
+        if cfg.pixels
+        else "proprioception + object poses"
+    )
+    methods = cfg.method_entries()
+    meta = {
+        "title": f"deas-vla demo: {cfg.task}, {cfg.policy} base policy"
+        + (", pixels" if cfg.pixels else "")
+        + (" (quick)" if cfg.quick else ""),
+        "command": f"`{command}`",
+        "environment": f"robosuite {cfg.task} (Panda, OSC pose, 20 Hz), time limit {env.time_limit} steps; "
+        f"the policy sees {observed}",
+        "data": f"{cfg.episodes} rollouts of the base policy on collection seeds, success rate "
+        f"{col.success_rate:.1%}",
+        "critic": "; ".join(critic_line(run, c) for c in cfg.critics_needed()) or "none",
+        "methods": "; ".join(f"{m.name} ({m.cost(cfg.n)}x): {m.description}" for m in methods),
+        "selection": f"N={cfg.n} candidates per decision; softmax temperature {cfg.temperature}; whole chunk "
+        f"executed; the RL methods' actor: {cfg.actor_name()}",
+        "evaluation": f"{cfg.eval_episodes} episodes per method on {cfg.eval_split} seeds {eval_seeds[0]}..{eval_seeds[-1]} "
+        "(disjoint from collection, BC and dev seeds; the same seeds for every method)",
+        "wall time": ", ".join(f"{k} {v}" for k, v in timings.items()),
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch threads {cfg.threads}, "
+        f"{cfg.workers} collection and evaluation processes",
+    }
+    if "diffusion_policy" in run.made:
+        base, demos = run.made["diffusion_policy"], run.made["bc_rollouts"]
+        meta["diffusion base policy"] = (
+            "LeRobot DiffusionPolicy (DDIM 10 steps, U-Net "
+            + "/".join(map(str, DOWN_DIMS))
+            + (", ResNet-18 from random weights, group norm" if cfg.pixels else "")
+            + f") trained from a fresh config by `finetune` (mode bc) for {base['steps']} steps on the BC demos: "
+            f"the {demos['demos']} successful episodes ({base['frames']} frames) of {demos['bc_rollouts']} scripted "
+            f"rollouts on BC seeds"
+        )
+    tuned = [(s.policy, run.made[s.folder_in(cfg)]) for s in STAGES if s.policy and s.folder_in(cfg) in run.made]
+    if tuned:
+        meta["fine-tuned policies"] = "; ".join(
+            f"{name}: `finetune` from the base checkpoint, {i['steps']} steps at lr {cfg.finetune_lr}, mode {i['mode']}, "
+            f"{i['frames']} frames ({' + '.join(_DATA_LABELS.get(Path(d).name, Path(d).name) for d in i['datasets'])}), "
+            f"weights ESS {100 * (i['ess_fraction'] or 0):.0f}%"
+            for name, i in tuned
+        )
+    return meta
+
+
+#: how the report names the datasets a fine-tune trained on (by folder)
+_DATA_LABELS = {"bc_demos": "BC demos", "rollouts": "rollouts", "rollouts_success": "successful rollouts"}
+
+
 def demo_command(cfg: DemoConfig) -> str:
     """The ``deas-vla demo`` command line that reproduces ``cfg`` (task, policy and output always,
     then every setting that differs from its default)."""
     return command_line("demo", dataclasses.replace(cfg, progress=True), always=("task", "policy", "output"))
 
 
+def _verdict(interval: Any) -> str:
+    """What an AUROC's 95% interval supports: above or below chance, or neither."""
+    if not isinstance(interval, list | tuple) or len(interval) != 2 or None in map(metric, interval):
+        return "undefined (one outcome only)"
+    lo, hi = interval
+    if hi < 0.5:
+        return "below chance"
+    if lo > 0.5:
+        return "above chance"
+    return "not distinguishable from chance"
+
+
 def _diagnostic_notes(results: list, heldout: dict[str, dict[str, Any]]) -> list[str]:
+    """The report's notes: each critic's ranking of its held-out collection episodes (V at the start
+    and at later frames, each AUROC with its 95% interval and only the verdict that interval
+    supports; Q against the realised returns), and each best-of-N method's candidate spread. A
+    metric ``eval.json`` holds as ``null`` reads as n/a."""
     notes = []
     for name, ev in heldout.items():
-        if "v_start_auroc" in ev:
-            cal = ev.get("q_calibration", {})
-            auc, n = ev["v_start_auroc"], ev["episodes"]
-            wins = round(ev["success_rate"] * n) if n else 0
-            note = (
-                f"{CRITIC_LABELS[name]} on {n} held-out collection episodes ({wins} successful): V(s_0) AUROC "
-                f"{auc:.3f}, Q-vs-return Pearson {cal.get('pearson', float('nan')):.3f}, MAE "
-                f"{cal.get('mae', float('nan')):.2f} (support [{ev['support'][0]:.1f}, {ev['support'][1]:.1f}])"
+        if "v_start_auroc" not in ev:
+            continue
+        cal = ev.get("q_calibration") or {}
+        n = int(metric(ev.get("episodes")) or 0)
+        rate = metric(ev.get("success_rate"))
+        wins = round(rate * n) if n and rate is not None else 0
+        interval = ev.get("v_start_auroc_interval")
+        support = ev.get("support") or [None, None]
+        note = (
+            f"{CRITICS[name].label} on {n} held-out collection episodes ({wins} successful): V(s_0) AUROC "
+            f"{fmt(ev['v_start_auroc'])}{fmt_interval(interval)}"
+        )
+        later = ev.get("v_auroc_by_step") or {}
+        if later:
+            note += ", " + ", ".join(
+                f"V(s_{t}) {fmt(r.get('auroc'))}{fmt_interval(r.get('interval'))} ({r.get('episodes')} running)"
+                for t, r in later.items()
             )
-            if auc < 0.5:  # (NaN, one outcome only, compares False)
-                note += (
-                    ". **Below chance**: V ranks these episodes' outcomes worse than a coin would, so this "
-                    "critic's picks say little; collect more rollouts (--episodes)"
-                )
-            notes.append(note)
+        note += (
+            f"; Q against the recorded chunks' returns: Pearson {fmt(cal.get('pearson'))}, Spearman "
+            f"{fmt(ev.get('q_return_spearman'))}, MAE {fmt(cal.get('mae'), 2)} (support "
+            f"[{fmt(support[0], 1)}, {fmt(support[1], 1)}])"
+        )
+        verdict = _verdict(interval) if "v_start_auroc_interval" in ev else None
+        if verdict == "below chance":
+            note += (
+                ". **Below chance**: V(s_0) ranks these episodes' outcomes worse than a coin would, beyond "
+                "its 95% interval; collect more rollouts (--episodes)"
+            )
+        elif verdict == "not distinguishable from chance":
+            note += (
+                f". With {n} held-out episodes the interval holds 0.5: they cannot tell how well V ranks "
+                "outcomes; the evaluation table is the measure of this critic"
+            )
+        notes.append(note)
     for r in results:
         if r.score_spread is not None:
             notes.append(

@@ -1,19 +1,22 @@
 """The settings of ``deas-vla demo``: :class:`DemoConfig` (the whole CLI), its ``--quick`` / full
-presets, the methods of each setting and the stage folders of a run.
+presets and the methods of each setting; every flag is checked by :meth:`DemoConfig.resolved`
+before any stage runs.
 
-``DemoConfig.stage_settings`` says what each stage's output depends on, so a rerun with other
-settings redoes exactly the stages they change (:mod:`deas_vla.recipes.stage_cache`).
+The stages and what each one's output depends on are the records of :mod:`deas_vla.recipes.demo.stages`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from deas_vla.config import option
 from deas_vla.errors import DeasError
+from deas_vla.recipes.demo.diffusion import HORIZON_MULTIPLE
+from deas_vla.recipes.demo.stages import CRITICS, STAGES, finetuned_policies, stage_settings
 from deas_vla.recipes.methods import ACTOR, ALIASES, METHODS, Method, select_methods
 from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robosuite_env import TASKS, EnvConfig
@@ -38,13 +41,6 @@ DEFAULT_METHODS = {
     ),
     "pixels": ("base", "deas-base", "iql-h1"),
 }
-#: fine-tuned policy name -> its stage folder
-FINETUNED = {"filtered-bc": "policy_filtered_bc", "bc-all": "policy_bc_all", "awr": "policy_awr"}
-#: critic name (a method's ``critic``) -> its stage folder in the run
-CRITIC_STAGES = {"deas": "critic_h16", "h1": "critic_h1", "qc": "critic_qc"}
-CRITIC_LABELS = {"deas": "DEAS critic", "h1": "H=1 critic", "qc": "QC critic"}
-#: methods that only exist for a fine-tuned diffusion policy on state
-NEEDS_FINETUNING = ("filtered-bc", "bc-all", "awr")
 ROUND_ONLY = ("finetuned", "finetuned-deas")
 
 
@@ -54,8 +50,6 @@ QUICK: dict[str, Any] = {
     "eval_episodes": 40,
     "bc_episodes": 40,
     "bc_steps": 3000,
-    # fine-tuning runs only for the diffusion base on state; on dev seeds, round 2's policy fine-tuned
-    # on the guided successes alone went from 30.0% (500 steps) to 50.0% (2000) against a 25.0% base
     "finetune_steps": 2000,
     "critic_steps": 1000,
     "critic_width": 256,
@@ -63,7 +57,7 @@ QUICK: dict[str, Any] = {
     "camera_size": 84,
     "bc_batch_size": 64,
 }
-#: the full setting (the issue's targets are stated for it)
+#: the full setting
 FULL: dict[str, Any] = {
     "episodes": 300,
     "eval_episodes": 150,
@@ -76,15 +70,8 @@ FULL: dict[str, Any] = {
     "camera_size": 84,
     "bc_batch_size": 64,
 }
-#: per setting (``scripted``, ``diffusion``, ``pixels``), on top of them. Quick scripted: 200
-#: rollouts and 150 evaluation episodes (chosen on dev seeds: with 100 rollouts and 40 episodes the
-#: table could not carry its claim); quick diffusion: 300 rollouts of a base cloned from 100 BC
-#: rollouts (on dev seeds, 100 rollouts gave a critic below chance, held-out AUROC 0.14, and no gain;
-#: 300 gave AUROC 0.66 and best-of-N over the base 70.0% vs 25.0%); quick pixels: the diffusion
-#: quick run's data (100 BC rollouts, 300 rollouts) at 64 px, batch 32, 4000 BC steps (0.48 s a step
-#: on two threads with finetune's frame cache), 150 evaluation episodes (with 40 BC rollouts and 1500
-#: steps the base succeeded in 0 of 15 rollouts; over 40 evaluation episodes deas-base's +15.0 points
-#: had p 0.109, over 150 its +24.0 had p < 0.001)
+#: per setting (``scripted``, ``diffusion``, ``pixels``), on top of :data:`QUICK` / :data:`FULL`;
+#: every value was chosen on dev seeds (``--eval-split dev``), as docs/presets.md records
 QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {"episodes": 200, "eval_episodes": 150},
     "diffusion": {"episodes": 300, "bc_episodes": 100},
@@ -97,9 +84,6 @@ QUICK_BY_SETTING: dict[str, dict[str, Any]] = {
         "bc_batch_size": 32,
     },
 }
-#: Full diffusion: 1000 critic steps, chosen on dev seeds 3000000..3000149 (``--eval-split dev``):
-#: over the same 300 rollouts and bc-all actor, deas 66.0% with 1000 critic steps against 46.0% with
-#: 3000 (p < 0.001); at 3000 the DEAS critic ranked held-out episodes below chance (AUROC 0.434).
 FULL_BY_SETTING: dict[str, dict[str, Any]] = {
     "scripted": {},
     "diffusion": {"critic_steps": 1000},
@@ -214,15 +198,20 @@ class DemoConfig(ExecutorOptions):
         setting = "pixels" if pixels else self.policy
         chosen = select_methods(given or DEFAULT_METHODS[setting])
         names = tuple(m.name for m in chosen)
-        if self.policy == "scripted" and any(n in NEEDS_FINETUNING for n in names):
-            bad = [n for n in names if n in NEEDS_FINETUNING]
-            raise DeasError(f"--methods {','.join(bad)}: fine-tuned methods need --policy diffusion")
+        tuned = [m.name for m in chosen if m.policy in finetuned_policies()]
+        if self.policy == "scripted" and tuned:
+            raise DeasError(f"--methods {','.join(tuned)}: fine-tuned methods need --policy diffusion")
         if pixels:
-            bad = [n for n in names if n in NEEDS_FINETUNING or n == "qc"]
+            bad = [m.name for m in chosen if m.name in tuned or m.critic == "qc"]
             if bad:
+                valid = [
+                    m.name
+                    for m in METHODS.values()
+                    if m.policy not in finetuned_policies() and m.critic != "qc" and m.name not in ROUND_ONLY
+                ]
                 raise DeasError(
                     f"--methods {','.join(bad)}: not in the pixel setting (its critics are trained on the base "
-                    "policy's own features); valid: base, deas-base, deas, deas-softmax, iql-h1"
+                    f"policy's own features); valid: {', '.join(valid)}"
                 )
         preset = (QUICK if self.quick else FULL) | (QUICK_BY_SETTING if self.quick else FULL_BY_SETTING)[
             setting
@@ -246,6 +235,23 @@ class DemoConfig(ExecutorOptions):
         ):
             if getattr(out, name) < 1:
                 raise DeasError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(out, name)}")
+        for name in ("batch_size", "horizon", "critic_width", "critic_depth", "bc_batch_size", "camera_size"):
+            if getattr(out, name) < 1:
+                raise DeasError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(out, name)}")
+        for name in ("seed", "critic_seed"):
+            if getattr(out, name) is not None and getattr(out, name) < 0:
+                raise DeasError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(out, name)}")
+        if out.max_steps is not None and out.max_steps <= out.horizon:
+            raise DeasError(
+                f"--max-steps must be > --horizon ({out.horizon}): the critics learn from chunks of H actions "
+                f"followed by a next state, got {out.max_steps}"
+            )
+        if not 0 < out.temperature < math.inf:
+            raise DeasError(f"--temperature must be a finite number > 0, got {out.temperature}")
+        if out.policy == "diffusion" and out.horizon % HORIZON_MULTIPLE:
+            raise DeasError(
+                f"--horizon {out.horizon}: the diffusion base policy's U-Net needs a multiple of {HORIZON_MULTIPLE}"
+            )
         if not 0 < out.expectile < 1:
             raise DeasError(f"--expectile must be in (0, 1), got {out.expectile}")
         if not 0 < out.finetune_lr <= 1:
@@ -283,18 +289,19 @@ class DemoConfig(ExecutorOptions):
         return "bc-all" if self.fine_tunes else "base"
 
     def policies_needed(self) -> list[str]:
-        """The policies the chosen methods run (``base`` first, then the fine-tuned ones)."""
+        """The policies the chosen methods run (``base`` first, then the fine-tuned ones in stage order)."""
         used = {self.actor_name() if m.policy == ACTOR else m.policy for m in self.method_entries()}
-        if self.rounds > 1:
-            used |= {"bc-all", "awr", "filtered-bc"} & set(self.methods)
-        return ["base"] + [p for p in FINETUNED if p in used]
+        return ["base"] + [p for p in finetuned_policies() if p in used]
 
     def critics_needed(self) -> list[str]:
-        """The critics the chosen methods (and the fine-tunes: ``awr``, rounds) use, in :data:`CRITIC_STAGES` order."""
+        """The critic kinds the chosen methods, the fine-tunes' data (``awr``'s scores) and the rounds
+        use, in :data:`~deas_vla.recipes.demo.stages.CRITICS` order."""
         used = {m.critic for m in self.method_entries()}
-        if "awr" in self.policies_needed() or self.rounds > 1:
+        policies = self.policies_needed()
+        used |= {c for stage in STAGES if stage.policy in policies for c in stage.uses}
+        if self.rounds > 1:
             used.add("deas")
-        return [c for c in CRITIC_STAGES if c in used]
+        return [c for c in CRITICS if c in used]
 
     @property
     def critic_training_seed(self) -> int:
@@ -302,49 +309,8 @@ class DemoConfig(ExecutorOptions):
         return self.seed if self.critic_seed is None else self.critic_seed
 
     def stage_settings(self) -> dict[str, dict[str, Any]]:
-        """What each stage's output depends on (each includes the stages before it)."""
-        env = {
-            "task": self.task,
-            "max_steps": self.max_steps,
-            "policy": self.policy,
-            "seed": self.seed,
-            "observation": self.observation,
-        }
-        if self.pixels:
-            env |= {"camera": self.camera, "camera_size": self.camera_size}
-        demos = env | {"bc_episodes": self.bc_episodes}
-        bc = {**demos, "bc_steps": self.bc_steps, "horizon": self.horizon, "trainer": "finetune"}
-        if self.bc_batch_size != 64:  # (runs made before this option keep their stages)
-            bc["bc_batch_size"] = self.bc_batch_size
-        rollouts = {**(bc if self.policy == "diffusion" else env), "episodes": self.episodes}
-        critic = {
-            **rollouts,
-            **({"critic_seed": self.critic_seed} if self.critic_seed not in (None, self.seed) else {}),
-            "critic_steps": self.critic_steps,
-            "critic_width": self.critic_width,
-            "critic_depth": self.critic_depth,
-            "batch_size": self.batch_size,
-        }
-        v_critic = critic | {"expectile": self.expectile}  # the QC critic has no expectile
-        h16 = v_critic | {"horizon": self.horizon}
-        ft = {"finetune_steps": self.finetune_steps, "finetune_lr": self.finetune_lr}
-        actor = rollouts | ft if self.fine_tunes else {}
-        return {
-            "bc_rollouts": demos,
-            "bc_demos": demos,
-            "diffusion_config": bc,
-            "diffusion_policy": bc,
-            "rollouts": rollouts,
-            "rollouts_success": rollouts,
-            "embeddings": rollouts,
-            "critic_h16": h16,
-            "critic_h1": v_critic | {"horizon": 1},
-            "scores": h16,
-            "policy_bc_all": rollouts | ft,
-            "policy_filtered_bc": rollouts | ft,
-            "policy_awr": h16 | ft,
-            "critic_qc": critic | {"horizon": self.horizon, "qc_samples": self.qc_samples, "actor": actor},
-        }
+        """Every stage folder -> what its output depends on (:data:`~deas_vla.recipes.demo.stages.STAGES`)."""
+        return stage_settings(self)
 
 
 def _alias(name: str) -> str:

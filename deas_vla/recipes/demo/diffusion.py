@@ -25,6 +25,36 @@ from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, IMAGE_PREFIX, STATE_KE
 TRAIN_INFO = "train_info.json"
 
 
+#: the U-Net's widths: the demo's (and the benchmarks') small diffusion policy
+DOWN_DIMS = (32, 64, 128)
+#: the U-Net halves the time axis once per width, so the horizon must be a multiple of this
+HORIZON_MULTIPLE = 2 ** len(DOWN_DIMS)
+
+
+def tiny_diffusion_config(horizon: int = 16, lr: float = 1e-3, warmup: int = 50, **fields: Any) -> Any:
+    """The small LeRobot ``DiffusionConfig`` of the demo and the benchmarks: DDIM 10 steps, U-Net
+    32/64/128, one observation step, the whole chunk of ``horizon`` executed. ``fields`` are more ``DiffusionConfig`` fields (e.g. ``input_features``;
+    left out, LeRobot takes the features from the dataset)."""
+    cfg_mod = require(
+        "lerobot.policies.diffusion.configuration_diffusion", "lerobot", "the diffusion base policy"
+    )
+    return cfg_mod.DiffusionConfig(
+        n_obs_steps=1,
+        horizon=horizon,
+        n_action_steps=horizon,
+        drop_n_last_frames=0,
+        down_dims=DOWN_DIMS,
+        diffusion_step_embed_dim=32,
+        noise_scheduler_type="DDIM",
+        num_train_timesteps=100,
+        num_inference_steps=10,
+        optimizer_lr=lr,
+        scheduler_warmup_steps=warmup,
+        device="cpu",
+        **fields,
+    )
+
+
 def diffusion_config(
     state_dim: int,
     env_dim: int | None,
@@ -35,12 +65,9 @@ def diffusion_config(
     lr: float = 1e-3,
     warmup: int = 50,
 ) -> Any:
-    """The demo's LeRobot ``DiffusionConfig``: ``observation.state`` plus the object poses
+    """The demo's :func:`tiny_diffusion_config` on ``observation.state`` plus the object poses
     (``env_dim``) or one camera (``camera``: ``observation.images.<camera>``, ``(3, S, S)``, LeRobot's
-    ResNet-18 with group norm, random initial weights: nothing is downloaded, random crop to 90%)."""
-    cfg_mod = require(
-        "lerobot.policies.diffusion.configuration_diffusion", "lerobot", "the diffusion base policy"
-    )
+    ResNet-18 with group norm, random initial weights, random crop to 90%)."""
     types = require("lerobot.configs.types", "lerobot", "the diffusion base policy")
     ft, pf = types.FeatureType, types.PolicyFeature
     inputs = {STATE_KEY: pf(ft.STATE, (state_dim,))}
@@ -58,21 +85,12 @@ def diffusion_config(
         )
     else:
         inputs[ENV_STATE_KEY] = pf(ft.ENV, (int(env_dim or 0),))
-    return cfg_mod.DiffusionConfig(
+    return tiny_diffusion_config(
+        horizon,
+        lr,
+        warmup,
         input_features=inputs,
         output_features={"action": pf(ft.ACTION, (action_dim,))},
-        n_obs_steps=1,
-        horizon=horizon,
-        n_action_steps=horizon,
-        drop_n_last_frames=0,
-        down_dims=(32, 64, 128),
-        diffusion_step_embed_dim=32,
-        noise_scheduler_type="DDIM",
-        num_train_timesteps=100,
-        num_inference_steps=10,
-        optimizer_lr=lr,
-        scheduler_warmup_steps=warmup,
-        device="cpu",
         **vision,
     )
 

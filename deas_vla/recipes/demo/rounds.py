@@ -76,13 +76,19 @@ def run_rounds(
     cfg: Any, env: Any, timer: Any, round1: Sequence[MethodResult], eval_seeds: Sequence[int]
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
-    from deas_vla.recipes.demo.config import CRITIC_STAGES
     from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
-    from deas_vla.recipes.demo.stages import collect_stage, score_stage, train_stage_critic
+    from deas_vla.recipes.demo.stages import (
+        CRITICS,
+        collect_stage,
+        critic_dir,
+        critic_done,
+        score_stage,
+        train_stage_critic,
+    )
     from deas_vla.recipes.demo.workbench import SourceRunner, bench_spec, policy_sources
     from deas_vla.recipes.report import format_table
     from deas_vla.recipes.robosuite_env import seeds
-    from deas_vla.recipes.rollouts import any_success, merged_dataset, successful_episodes
+    from deas_vla.recipes.rollouts import any_success, collected_episodes, merged_dataset, successful_episodes
     from deas_vla.recipes.stage_cache import prepare_stages
 
     run = cfg.run_dir
@@ -96,11 +102,12 @@ def run_rounds(
         "eval_episodes": cfg.eval_episodes,
         "eval_split": cfg.eval_split,
     }
-    stage_names = ["rollouts", "rollouts_success", "all_rollouts", "critic_h16", "scores", "policy"]
+    critic_folder = CRITICS["deas"].folder_in(cfg)
+    stage_names = ["rollouts", "rollouts_success", "all_rollouts", critic_folder, "scores", "policy"]
     prepare_stages(run / "round_1", {name: {**chain, "round": 1} for name in stage_names})
     first, selection = choose_first_policy(cfg, timer)
     chain["first"] = first
-    policy_dir, critic_dir = Path(sources[first]), run / CRITIC_STAGES["deas"]
+    policy_dir, critic = Path(sources[first]), critic_dir(cfg, "deas")
     rounds: list[dict[str, Any]] = []
     all_rollouts = [run / "rollouts"]
     for k in range(1, cfg.rounds + 1):
@@ -112,61 +119,56 @@ def run_rounds(
             info.update(policy=first, collected_with=cfg.policy, policy_dir=str(policy_dir))
         else:
             # 1. collect with round k-1's policy guided by round k-1's critic
-            t0 = time.perf_counter()
-            runner = SourceRunner(str(policy_dir), cfg.task, cfg.seed, critic=str(critic_dir), n=cfg.n)
+            runner = SourceRunner(str(policy_dir), cfg.task, cfg.seed, critic=str(critic), n=cfg.n)
             ep_seeds = seeds("collect", cfg.episodes * k, cfg.task)[cfg.episodes * (k - 1) :]
-            col = collect_stage(
-                cfg,
-                env,
-                runner,
-                rdir / "rollouts",
-                cfg.episodes,
-                policy_name=f"round-{k}-guided",
-                desc=f"round {k}: collect (guided)",
-                episode_seeds=ep_seeds,
-            )
-            timer.done(f"round {k}: collect guided rollouts", t0, reused=col.resumed_from >= cfg.episodes)
+            done = collected_episodes(rdir / "rollouts") >= cfg.episodes
+            with timer.stage(f"round {k}: collect guided rollouts", reused=done):
+                col = collect_stage(
+                    cfg,
+                    env,
+                    runner,
+                    rdir / "rollouts",
+                    cfg.episodes,
+                    policy_name=f"round-{k}-guided",
+                    desc=f"round {k}: collect (guided)",
+                    episode_seeds=ep_seeds,
+                )
             all_rollouts.append(rdir / "rollouts")
             # 2. the critic on all rollouts so far
-            t0 = time.perf_counter()
-            new_critic = rdir / "critic_h16"
-            reused = (new_critic / "eval.json").is_file()
-            merged = merged_dataset(all_rollouts, rdir / "all_rollouts")
-            train_stage_critic(cfg, merged, "deas", out=new_critic)
-            timer.done(
-                f"round {k}: train DEAS critic on all {len(all_rollouts)} collections", t0, reused=reused
-            )
+            new_critic = rdir / critic_folder
+            label = f"round {k}: train DEAS critic on all {len(all_rollouts)} collections"
+            with timer.stage(label, reused=critic_done(new_critic)):
+                merged = merged_dataset(all_rollouts, rdir / "all_rollouts")
+                train_stage_critic(cfg, merged, "deas", out=new_critic)
             # 3. fine-tune round k-1's policy on the guided rollouts
-            t0 = time.perf_counter()
             out = rdir / "policy"
-            reused = (out / TRAIN_INFO).is_file()
             common = dict(policy=policy_dir, lr=cfg.finetune_lr, seed=cfg.seed, progress=cfg.progress)
             demos = run / "bc_demos"
-            if cfg.round_mode == "awr":
-                scores = score_stage(cfg, rdir / "rollouts", new_critic, rdir / "scores")
-                train_policy(
-                    out, [demos, rdir / "rollouts"], cfg.finetune_steps, scores=[scores], mode="awr", **common
-                )
-            else:
-                sets = [demos]
-                if any_success(rdir / "rollouts"):
-                    sets.append(successful_episodes(rdir / "rollouts", rdir / "rollouts_success")[0])
-                train_policy(out, sets, cfg.finetune_steps, mode="bc", **common)
-            timer.done(f"round {k}: fine-tune ({cfg.round_mode})", t0, reused=reused)
+            with timer.stage(f"round {k}: fine-tune ({cfg.round_mode})", reused=(out / TRAIN_INFO).is_file()):
+                if cfg.round_mode == "awr":
+                    scores = score_stage(cfg, rdir / "rollouts", new_critic, rdir / "scores")
+                    train_policy(
+                        out, [demos, rdir / "rollouts"], cfg.finetune_steps, scores=[scores], mode="awr", **common
+                    )
+                else:
+                    sets = [demos]
+                    if any_success(rdir / "rollouts"):
+                        sets.append(successful_episodes(rdir / "rollouts", rdir / "rollouts_success")[0])
+                    train_policy(out, sets, cfg.finetune_steps, mode="bc", **common)
             info.update(
                 policy=f"round {k - 1}'s policy fine-tuned ({cfg.round_mode}) on the guided rollouts",
                 collected_with=f"round {k - 1}'s policy + DEAS best-of-{cfg.n}",
                 guided_collection_success=col.success_rate,
                 policy_dir=str(out),
             )
-            policy_dir, critic_dir = out, new_critic
+            policy_dir, critic = out, new_critic
         # 4. evaluate alone and guided (paired with round 1's base on the same seeds)
         t0 = time.perf_counter()
         spec = bench_spec(
             cfg,
             ROUND_METHODS,
             policies={"base": sources["base"], "finetuned": str(policy_dir)},
-            critics={"deas": str(critic_dir)},
+            critics={"deas": str(critic)},
             trace=False,
         )
         results, reused = _evaluate(cfg, spec, eval_seeds)

@@ -1,27 +1,197 @@
-"""The training stages of ``deas-vla demo``, each reused when a rerun finds it done: the diffusion
-base policy (scripted BC demos -> ``finetune`` from a fresh config), the critics (``train-critic``,
-the QC trainer), ``score``, ``embed --encoder policy:<checkpoint>`` and the fine-tuned policies.
+"""The stages of ``deas-vla demo`` as data: one :class:`Stage` record per stage, in run order
+(:data:`STAGES`), and one :class:`CriticKind` per critic the methods can ask for (:data:`CRITICS`).
+
+A stage record says which folder of the run it writes, the label its wall time is reported under,
+what its output depends on (the stage cache, :mod:`deas_vla.recipes.stage_cache`, redoes it when
+that changes), when the chosen settings need it, how to tell it was finished before, and the
+function that makes it (reusing or resuming what is there). The demo runs the needed records in
+order (:func:`run_stages`); the report reads what they return.
+
+Adding a fine-tuned policy is one :func:`finetune_stage` record here (plus its method in
+:data:`deas_vla.recipes.methods.METHODS`, whose ``policy`` is the record's ``policy``); adding a
+critic kind is one :class:`CriticKind` in :data:`CRITICS` (a method's ``critic`` names it).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from deas_vla.errors import DeasError
-from deas_vla.recipes.demo.config import CRITIC_STAGES, FINETUNED, DemoConfig
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, RobosuiteEnv
+from deas_vla.recipes.stage_cache import read_json
+
+if TYPE_CHECKING:
+    from deas_vla.recipes.demo.config import DemoConfig
+
+Settings = Callable[["DemoConfig"], dict[str, Any]]
 
 
+# ---- what each stage's output depends on (each includes the stages before it) --------------------
+def env_settings(c: DemoConfig) -> dict[str, Any]:
+    env = {"task": c.task, "max_steps": c.max_steps, "policy": c.policy, "seed": c.seed, "observation": c.observation}
+    return env | ({"camera": c.camera, "camera_size": c.camera_size} if c.pixels else {})
+
+
+def demo_settings(c: DemoConfig) -> dict[str, Any]:
+    return env_settings(c) | {"bc_episodes": c.bc_episodes}
+
+
+def bc_settings(c: DemoConfig) -> dict[str, Any]:
+    bc = demo_settings(c) | {"bc_steps": c.bc_steps, "horizon": c.horizon, "trainer": "finetune"}
+    # recorded only when it differs from 64, so a record without the key means 64
+    return bc | ({"bc_batch_size": c.bc_batch_size} if c.bc_batch_size != 64 else {})
+
+
+def rollout_settings(c: DemoConfig) -> dict[str, Any]:
+    return (bc_settings(c) if c.policy == "diffusion" else env_settings(c)) | {"episodes": c.episodes}
+
+
+def critic_settings(c: DemoConfig) -> dict[str, Any]:
+    # the critic seed is recorded only when it is not --seed, so a record without it means --seed
+    seed = {"critic_seed": c.critic_seed} if c.critic_seed not in (None, c.seed) else {}
+    return rollout_settings(c) | seed | {
+        "critic_steps": c.critic_steps,
+        "critic_width": c.critic_width,
+        "critic_depth": c.critic_depth,
+        "batch_size": c.batch_size,
+    }
+
+
+def finetune_settings(c: DemoConfig) -> dict[str, Any]:
+    return {"finetune_steps": c.finetune_steps, "finetune_lr": c.finetune_lr}
+
+
+# ---- the records ------------------------------------------------------------------------------------
+@dataclass
+class DemoRun:
+    """What the stages of one run share: its settings, the env, and what each stage returned (by
+    folder), which the report reads."""
+
+    cfg: DemoConfig
+    env: RobosuiteEnv
+    made: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def dir(self) -> Path:
+        return self.cfg.run_dir
+
+    @property
+    def embeddings(self) -> Path | None:
+        """The policy-feature cache the critics read (``--observation pixels``), else ``None``."""
+        return self.dir / "embeddings" if self.cfg.pixels else None
+
+
+def _format(name: str | Callable[[DemoConfig], str], cfg: DemoConfig) -> str:
+    return name(cfg) if callable(name) else name.format(**vars(cfg))
+
+
+@dataclass(frozen=True)
+class Stage:
+    """One stage of the demo.
+
+    ``folder`` and ``label`` are formatted with the settings (``"policy_{policy}"``), or functions
+    of them; ``run``
+    makes (or resumes, or reuses) ``<run>/<folder>`` and returns what the report reads of it;
+    ``done(run, folder)`` says it was finished before this run (its earlier wall time is kept);
+    ``extra``: the other folders it writes, each with what it depends on; ``policy`` / ``critic``:
+    the policy (a method's ``policy``) or critic kind it makes; ``uses``: the critic kinds it reads.
+    """
+
+    folder: str | Callable[[DemoConfig], str]
+    label: str | Callable[[DemoConfig], str]
+    settings: Settings
+    run: Callable[[DemoRun], Any]
+    needed: Callable[[DemoConfig], bool]
+    done: Callable[[DemoRun, Path], bool]
+    extra: tuple[tuple[str, Settings], ...] = ()
+    policy: str | None = None
+    critic: str | None = None
+    uses: tuple[str, ...] = ()
+
+    def folder_in(self, cfg: DemoConfig) -> str:
+        return _format(self.folder, cfg)
+
+    def label_in(self, cfg: DemoConfig) -> str:
+        return _format(self.label, cfg)
+
+    def outputs(self, cfg: DemoConfig) -> dict[str, dict[str, Any]]:
+        """Every folder this stage writes -> what it depends on."""
+        return {self.folder_in(cfg): self.settings(cfg), **{name: s(cfg) for name, s in self.extra}}
+
+
+@dataclass(frozen=True)
+class CriticKind:
+    """One critic the methods can ask for: ``name`` is a method's ``critic``; ``label`` names it in
+    the report; ``chunk``: it scores whole chunks of ``--horizon`` actions (else one action, H = 1);
+    ``target``: ``v`` (DEAS's detached V, :func:`deas_vla.train.train_critic`) or ``qc`` (the max over
+    the actor's chunks at s_(t+H), :mod:`deas_vla.recipes.qc`); ``folder`` and ``stage`` (its stage's
+    label) are formatted with the settings and ``h``, its horizon."""
+
+    name: str
+    label: str
+    chunk: bool
+    target: str
+    folder: str
+    stage: str
+
+    def horizon(self, cfg: DemoConfig) -> int:
+        return cfg.horizon if self.chunk else 1
+
+    def folder_in(self, cfg: DemoConfig) -> str:
+        return self.folder.format(h=self.horizon(cfg))
+
+    def stage_in(self, cfg: DemoConfig) -> str:
+        return self.stage.format(h=self.horizon(cfg))
+
+    def settings(self, cfg: DemoConfig) -> dict[str, Any]:
+        if self.target == "qc":  # no expectile: QC's target does not use V
+            actor = rollout_settings(cfg) | finetune_settings(cfg) if cfg.fine_tunes else {}
+            return critic_settings(cfg) | {"horizon": cfg.horizon, "qc_samples": cfg.qc_samples, "actor": actor}
+        return critic_settings(cfg) | {"expectile": cfg.expectile, "horizon": self.horizon(cfg)}
+
+
+CRITICS: dict[str, CriticKind] = {
+    k.name: k
+    for k in (
+        CriticKind("deas", "DEAS critic", True, "v", "critic_h{h}", "train DEAS critic (H={h})"),
+        CriticKind("h1", "H=1 critic", False, "v", "critic_h{h}", "train H=1 critic"),
+        CriticKind("qc", "QC critic", True, "qc", "critic_qc", "train QC critic"),
+    )
+}
+
+
+def critic_dir(cfg: DemoConfig, name: str) -> Path:
+    """The folder of the critic kind ``name`` in the run."""
+    return cfg.run_dir / CRITICS[name].folder_in(cfg)
+
+
+# ---- done checks ------------------------------------------------------------------------------------
 def critic_done(path: Path) -> bool:
     return (path / "model.safetensors").is_file() and (path / "eval.json").is_file()
 
 
+def _trained(run: DemoRun, path: Path) -> bool:
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO
+
+    return (path / TRAIN_INFO).is_file()
+
+
+def _collected(count: Callable[[DemoConfig], int]) -> Callable[[DemoRun, Path], bool]:
+    def done(run: DemoRun, path: Path) -> bool:
+        from deas_vla.recipes.rollouts import collected_episodes
+
+        return collected_episodes(path) >= count(run.cfg)
+
+    return done
+
+
+# ---- what the stages do -----------------------------------------------------------------------------
 def critic_train_config(
     cfg: DemoConfig, dataset: Path, out: Path, horizon: int, embeddings: Path | None = None
 ) -> Any:
@@ -57,21 +227,57 @@ def train_stage_critic(
     out: Path | None = None,
     embeddings: Path | None = None,
 ) -> Path:
-    """Train (or resume, or reuse) the critic ``name`` (``deas``, ``h1`` or ``qc``) on ``dataset``;
-    QC samples its bootstrap chunks from ``policy`` (the actor's chunk form)."""
+    """Train (or resume, or reuse) the critic kind ``name`` on ``dataset``; a ``qc`` critic
+    samples its bootstrap chunks from ``policy`` (the actor's chunk form)."""
     from deas_vla.train import train_critic
 
-    out = out or cfg.run_dir / CRITIC_STAGES[name]
+    kind = CRITICS[name]
+    out = out or critic_dir(cfg, name)
     if critic_done(out):
+        _check_stored_critic(out)
         return out
-    if name == "qc":
-        from deas_vla.recipes.qc import sampler_for, train_qc_critic
+    if kind.target == "qc":
+        return _train_qc(critic_train_config(cfg, dataset, out, kind.horizon(cfg)), cfg, policy)
+    return train_critic(critic_train_config(cfg, dataset, out, kind.horizon(cfg), embeddings))
 
-        tc = dataclasses.replace(critic_train_config(cfg, dataset, out, cfg.horizon), resume=False)
-        sampler = sampler_for(policy, seed=cfg.critic_training_seed)
-        return train_qc_critic(tc, sampler, cfg.qc_samples, policy_name=cfg.policy)
-    horizon = cfg.horizon if name == "deas" else 1
-    return train_critic(critic_train_config(cfg, dataset, out, horizon, embeddings))
+
+def _train_qc(tc: Any, cfg: DemoConfig, policy: Any) -> Path:
+    """The QC critic: the actor's chunk table at every frame training needs (reused when made with
+    the same settings), then ``train-critic`` bootstrapping from the best of those chunks."""
+    from deas_vla.recipes.qc import sampler_for, write_policy_chunks
+    from deas_vla.train import train_critic
+
+    table = write_policy_chunks(
+        tc,
+        sampler_for(policy, seed=cfg.critic_training_seed),
+        cfg.qc_samples,
+        Path(tc.output) / "policy_chunks.safetensors",
+        policy_name=cfg.policy,
+    )
+    return train_critic(dataclasses.replace(tc, bootstrap="policy-max", policy_chunks=str(table)))
+
+
+def _check_stored_critic(folder: Path) -> None:
+    """Refuse a critic an earlier run left that no longer loads (a file cut short), before any
+    stage or evaluation process uses it."""
+    from deas_vla.critic import Critic
+
+    try:
+        Critic.from_pretrained(folder)
+    except DeasError as exc:
+        raise DeasError(f"{exc} (a critic an earlier run trained: delete {folder} to train it again)") from None
+
+
+def _train_critic(name: str, run: DemoRun) -> Path:
+    cfg = run.cfg
+    policy = None
+    if CRITICS[name].target == "qc":
+        from deas_vla.recipes.demo.workbench import policy_handle, policy_sources
+        from deas_vla.recipes.methods import ACTOR
+
+        actor = policy_sources(cfg)[ACTOR if cfg.fine_tunes else "base"]
+        policy = policy_handle(actor, cfg.task, cfg.seed).chunk
+    return train_stage_critic(cfg, run.dir / "rollouts", name, policy, embeddings=run.embeddings)
 
 
 def score_stage(cfg: DemoConfig, dataset: Path, critic: Path, out: Path) -> Path:
@@ -83,16 +289,15 @@ def score_stage(cfg: DemoConfig, dataset: Path, critic: Path, out: Path) -> Path
     return out
 
 
-def embed_stage(cfg: DemoConfig, dataset: Path, policy_dir: Path, out: Path) -> Path:
-    """The base policy's frozen features of every frame of ``dataset``, as ``deas-vla embed
-    --encoder policy:<policy_dir>`` writes them (resumed / reused)."""
+def _embed(run: DemoRun) -> Path:
+    """The base policy's frozen features of every rollout frame, as ``deas-vla embed --encoder
+    policy:<checkpoint>`` writes them (resumed / reused)."""
     from deas_vla.embeddings.cache import write_embedding_cache
     from deas_vla.embeddings.factory import encoder_from_spec
 
-    encoder = encoder_from_spec(f"policy:{policy_dir}", dataset=str(dataset), device="cpu")
-    return write_embedding_cache(
-        dataset, encoder, out, batch_size=64, resume=out.exists(), progress=cfg.progress
-    )
+    data, out = run.dir / "rollouts", run.dir / "embeddings"
+    encoder = encoder_from_spec(f"policy:{run.dir / 'diffusion_policy'}", dataset=str(data), device="cpu")
+    return write_embedding_cache(data, encoder, out, batch_size=64, resume=out.exists(), progress=run.cfg.progress)
 
 
 def check_offscreen_gl() -> None:
@@ -129,36 +334,36 @@ def collect_stage(
     return collect(env, runner, out, episodes, progress=cfg.progress, episode_source=source, **kw)
 
 
-def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str, Any]) -> None:
-    """The diffusion base policy: scripted BC rollouts -> their successful episodes (the BC demos)
-    -> ``finetune`` from a fresh config (mode bc)."""
-    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy, write_policy_config
+def _collect_bc(run: DemoRun) -> dict[str, Any]:
+    """The BC demos: scripted rollouts on BC seeds, then their successful episodes."""
     from deas_vla.recipes.rollouts import ChunkPolicyRunner, successful_episodes
     from deas_vla.recipes.scripted import ScriptedPolicy
 
-    run = cfg.run_dir
-    t0 = time.perf_counter()
+    cfg = run.cfg
     runner = ChunkPolicyRunner(ScriptedPolicy(cfg.task, seed=cfg.seed))
     res = collect_stage(
         cfg,
-        env,
+        run.env,
         runner,
-        run / "bc_rollouts",
+        run.dir / "bc_rollouts",
         cfg.bc_episodes,
         split="bc",
         policy_name="scripted",
         desc="collect BC rollouts (scripted)",
     )
-    reused = res.resumed_from >= cfg.bc_episodes
-    _, kept = successful_episodes(run / "bc_rollouts", run / "bc_demos")
-    info.update(demos_success_rate=res.success_rate, demos=kept, bc_rollouts=cfg.bc_episodes)
-    timer.done("collect BC demos", t0, reused=reused)
-    t0 = time.perf_counter()
-    out = run / "diffusion_policy"
-    reused = (out / TRAIN_INFO).is_file()
+    _, kept = successful_episodes(run.dir / "bc_rollouts", run.dir / "bc_demos")
+    return {"demos_success_rate": res.success_rate, "demos": kept, "bc_rollouts": cfg.bc_episodes}
+
+
+def _train_base(run: DemoRun) -> dict[str, Any]:
+    """The diffusion base policy: ``finetune`` from a fresh config (mode bc) on the BC demos."""
+    from deas_vla.recipes.demo.diffusion import train_policy, write_policy_config
+
+    cfg, env = run.cfg, run.env
+    out = run.dir / "diffusion_policy"
     feats = env.features()
     config = write_policy_config(
-        run / "diffusion_config",
+        run.dir / "diffusion_config",
         state_dim=feats["observation.state"]["shape"][0],
         env_dim=None if cfg.pixels else feats[ENV_STATE_KEY]["shape"][0],
         action_dim=env.action_dim,
@@ -168,7 +373,7 @@ def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str,
     )
     train_policy(
         out,
-        [run / "bc_demos"],
+        [run.dir / "bc_demos"],
         cfg.bc_steps,
         policy_config=config,
         mode="bc",
@@ -176,37 +381,199 @@ def collect_base(cfg: DemoConfig, env: RobosuiteEnv, timer: Any, info: dict[str,
         seed=cfg.seed,
         progress=cfg.progress,
     )
-    info.update(json.loads((out / TRAIN_INFO).read_text()))
-    timer.done("train diffusion policy (BC, finetune from a fresh config)", t0, reused=reused)
+    return _train_info(out)
 
 
-def finetune_stages(cfg: DemoConfig, timer: Any) -> dict[str, dict[str, Any]]:
-    """``bc-all``, ``filtered-bc`` and ``awr`` as the chosen methods need them (each ``finetune``
-    from the base checkpoint, on the BC demos + rollouts); returns their ``train_info``."""
-    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
+def _collect(run: DemoRun) -> Any:
+    from deas_vla.recipes.demo.workbench import SourceRunner, policy_sources
+
+    cfg = run.cfg
+    runner = SourceRunner(policy_sources(cfg)["base"], cfg.task, cfg.seed)
+    return collect_stage(
+        cfg,
+        run.env,
+        runner,
+        run.dir / "rollouts",
+        cfg.episodes,
+        split="collect",
+        policy_name=cfg.policy,
+        desc=f"collect rollouts ({cfg.policy})",
+    )
+
+
+def _train_info(folder: Path) -> dict[str, Any]:
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO
+
+    return read_json(
+        folder / TRAIN_INFO, "the record of a finished training", f"delete {folder} to train it again"
+    )
+
+
+# ---- fine-tuned policies: what each one trains on ---------------------------------------------------
+def demos_and_rollouts(run: DemoRun) -> dict[str, Any]:
+    """``finetune`` data: the BC demos + every rollout."""
+    return {"datasets": [run.dir / "bc_demos", run.dir / "rollouts"]}
+
+
+def demos_and_successes(run: DemoRun) -> dict[str, Any]:
+    """``finetune`` data: the BC demos + the successful rollouts (the demos alone where none succeeded)."""
     from deas_vla.recipes.rollouts import any_success, successful_episodes
 
-    run = cfg.run_dir
-    base, demos, data = run / "diffusion_policy", run / "bc_demos", run / "rollouts"
-    infos: dict[str, dict[str, Any]] = {}
-    for name in cfg.policies_needed():
-        if name not in FINETUNED:
+    data = run.dir / "rollouts"
+    sets = [run.dir / "bc_demos"]
+    if any_success(data):
+        sets.append(successful_episodes(data, run.dir / "rollouts_success")[0])
+    return {"datasets": sets}
+
+
+def demos_and_deas_weighted_rollouts(run: DemoRun) -> dict[str, Any]:
+    """``finetune`` data: the BC demos (weight 1) + the rollouts scored by the DEAS critic."""
+    data = run.dir / "rollouts"
+    scores = score_stage(run.cfg, data, critic_dir(run.cfg, "deas"), run.dir / "scores")
+    return {"datasets": [run.dir / "bc_demos", data], "scores": [scores]}
+
+
+def _finetune(data: Callable[[DemoRun], dict[str, Any]], mode: str, folder: str, run: DemoRun) -> dict[str, Any]:
+    from deas_vla.recipes.demo.diffusion import train_policy
+
+    cfg = run.cfg
+    out = run.dir / folder
+    train_policy(
+        out,
+        mode=mode,
+        steps=cfg.finetune_steps,
+        policy=run.dir / "diffusion_policy",
+        lr=cfg.finetune_lr,
+        seed=cfg.seed,
+        progress=cfg.progress,
+        **data(run),
+    )
+    return _train_info(out)
+
+
+def finetune_stage(
+    policy: str,
+    data: Callable[[DemoRun], dict[str, Any]],
+    mode: str = "bc",
+    critic: str | None = None,
+    extra: Sequence[tuple[str, Settings]] = (),
+) -> Stage:
+    """The stage of the fine-tuned policy ``policy``: ``finetune`` (``mode``) from the base
+    checkpoint on ``data(run)`` (``datasets``, ``scores``: the arguments of
+    :func:`~deas_vla.recipes.demo.diffusion.train_policy`); ``critic``: the critic kind its data
+    depends on; ``extra``: the folders ``data`` writes, with what they depend on."""
+    folder = "policy_" + policy.replace("-", "_")
+
+    def settings(c: DemoConfig) -> dict[str, Any]:
+        base = CRITICS[critic].settings(c) if critic else rollout_settings(c)
+        return base | finetune_settings(c)
+
+    return Stage(
+        folder=folder,
+        label=f"fine-tune {policy}",
+        settings=settings,
+        run=partial(_finetune, data, mode, folder),
+        needed=lambda c: policy in c.policies_needed(),
+        done=_trained,
+        extra=tuple(extra),
+        policy=policy,
+        uses=(critic,) if critic else (),
+    )
+
+
+def critic_stage(name: str) -> Stage:
+    """The stage that trains the critic kind ``name`` on the rollouts."""
+    kind = CRITICS[name]
+    return Stage(
+        folder=kind.folder_in,
+        label=kind.stage_in,
+        settings=kind.settings,
+        run=partial(_train_critic, name),
+        needed=lambda c: name in c.critics_needed(),
+        done=lambda run, path: critic_done(path),
+        critic=name,
+    )
+
+
+def _diffusion(c: DemoConfig) -> bool:
+    return c.policy == "diffusion"
+
+
+#: Every stage, in run order (the QC critic after the fine-tunes: it bootstraps from the actor).
+STAGES: tuple[Stage, ...] = (
+    Stage(
+        "bc_rollouts",
+        "collect BC demos",
+        demo_settings,
+        _collect_bc,
+        needed=_diffusion,
+        done=_collected(lambda c: c.bc_episodes),
+        extra=(("bc_demos", demo_settings),),
+    ),
+    Stage(
+        "diffusion_policy",
+        "train diffusion policy (BC, finetune from a fresh config)",
+        bc_settings,
+        _train_base,
+        needed=_diffusion,
+        done=_trained,
+        extra=(("diffusion_config", bc_settings),),
+    ),
+    Stage(
+        "rollouts",
+        "collect rollouts",
+        rollout_settings,
+        _collect,
+        needed=lambda c: True,
+        done=_collected(lambda c: c.episodes),
+    ),
+    Stage(
+        "embeddings",
+        "embed rollouts (policy features)",
+        rollout_settings,
+        _embed,
+        needed=lambda c: c.pixels,
+        done=lambda run, path: (path / "meta.json").is_file(),
+    ),
+    critic_stage("deas"),
+    critic_stage("h1"),
+    finetune_stage("filtered-bc", demos_and_successes, extra=(("rollouts_success", rollout_settings),)),
+    finetune_stage("bc-all", demos_and_rollouts),
+    finetune_stage(
+        "awr", demos_and_deas_weighted_rollouts, mode="awr", critic="deas", extra=(("scores", CRITICS["deas"].settings),)
+    ),
+    critic_stage("qc"),
+)
+
+
+def finetuned_policies() -> dict[str, str]:
+    """Policy name -> folder of every fine-tuned policy a stage makes, in stage order."""
+    return {s.policy: s.folder for s in STAGES if s.policy is not None}
+
+
+def stage_settings(cfg: DemoConfig) -> dict[str, dict[str, Any]]:
+    """Every folder any stage writes -> what it depends on (each includes the stages before it)."""
+    out: dict[str, dict[str, Any]] = {}
+    for stage in STAGES:
+        out.update(stage.outputs(cfg))
+    return out
+
+
+def renamed_folders(cfg: DemoConfig) -> dict[str, str]:
+    """Stage folder -> the name it has in runs made with other settings: the DEAS critic's folder
+    follows ``--horizon`` (``critic_h8``), while runs made before folders followed it wrote it as
+    ``critic_h16`` whatever the horizon."""
+    deas = CRITICS["deas"].folder_in(cfg)
+    return {deas: "critic_h16"} if deas != "critic_h16" else {}
+
+
+def run_stages(run: DemoRun, timer: Any) -> None:
+    """Run every stage the settings need, in order, each timed (a stage finished before is timed
+    as reused); what each returns is kept in ``run.made`` by folder."""
+    for stage in STAGES:
+        cfg = run.cfg
+        if not stage.needed(cfg):
             continue
-        out = run / FINETUNED[name]
-        t0 = time.perf_counter()
-        reused = (out / TRAIN_INFO).is_file()
-        common = dict(policy=base, lr=cfg.finetune_lr, seed=cfg.seed, progress=cfg.progress)
-        if name == "bc-all":
-            train_policy(out, [demos, data], cfg.finetune_steps, mode="bc", **common)
-        elif name == "filtered-bc":
-            # no successful rollout at all: Filtered BC is BC on the demos alone
-            sets = [demos] + (
-                [successful_episodes(data, run / "rollouts_success")[0]] if any_success(data) else []
-            )
-            train_policy(out, sets, cfg.finetune_steps, mode="bc", **common)
-        else:
-            scores = score_stage(cfg, data, run / CRITIC_STAGES["deas"], run / "scores")
-            train_policy(out, [demos, data], cfg.finetune_steps, scores=[scores], mode="awr", **common)
-        infos[name] = json.loads((out / TRAIN_INFO).read_text())
-        timer.done(f"fine-tune {name}", t0, reused=reused)
-    return infos
+        folder = stage.folder_in(cfg)
+        with timer.stage(stage.label_in(cfg), reused=stage.done(run, run.dir / folder)):
+            run.made[folder] = stage.run(run)

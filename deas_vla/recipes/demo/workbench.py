@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from deas_vla.recipes.demo.config import CRITIC_STAGES, FINETUNED, DemoConfig
+from deas_vla.recipes.demo.config import DemoConfig
+from deas_vla.recipes.demo.stages import critic_dir, finetuned_policies
 from deas_vla.recipes.methods import ACTOR, select_methods
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, EnvConfig, RobosuiteEnv
 
@@ -61,9 +62,10 @@ def policy_sources(cfg: DemoConfig) -> dict[str, str]:
     (``--policy diffusion --methods base,awr,deas-base`` runs no ``bc-all``)."""
     run = cfg.run_dir
     out = {"base": "scripted" if cfg.policy == "scripted" else str(run / "diffusion_policy")}
+    folders = finetuned_policies()
     for name in cfg.policies_needed():
-        if name in FINETUNED:
-            out[name] = str(run / FINETUNED[name])
+        if name in folders:
+            out[name] = str(run / folders[name])
     actor = cfg.actor_name()
     if actor in out:
         out[ACTOR] = out[actor]
@@ -154,7 +156,7 @@ def bench_spec(cfg: DemoConfig, methods: tuple[str, ...] | None = None, **over: 
         task=cfg.task,
         seed=cfg.seed,
         policies=policy_sources(cfg),
-        critics={name: str(cfg.run_dir / CRITIC_STAGES[name]) for name in cfg.critics_needed()},
+        critics={name: str(critic_dir(cfg, name)) for name in cfg.critics_needed()},
         methods=tuple(methods or cfg.methods),
         n=cfg.n,
         temperature=cfg.temperature,
