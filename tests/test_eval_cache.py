@@ -13,7 +13,14 @@ import pytest
 pytest.importorskip("robosuite")
 
 from deas_vla.errors import DeasError  # noqa: E402
-from deas_vla.recipes.demo.eval_cache import EvalCache, evaluate_cached, folder_fingerprint  # noqa: E402
+from deas_vla.recipes.demo.eval_cache import (  # noqa: E402
+    EvalCache,
+    add_checksums,
+    evaluate_cached,
+    folder_fingerprint,
+    main,
+    records_checksum,
+)
 from deas_vla.recipes.demo.workbench import BenchSpec, build_workbench  # noqa: E402
 from deas_vla.recipes.methods import METHODS  # noqa: E402
 from deas_vla.recipes.robosuite_env import EnvConfig  # noqa: E402
@@ -201,8 +208,33 @@ def test_a_damaged_entry_names_its_file(tmp_path: Path) -> None:
         evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     record = json.loads(good)
     del record["episodes"][str(SEEDS[1])]["success"]
+    record["checksum"] = records_checksum(record)  # past the checksum: the record itself is checked
     entry.write_text(json.dumps(record))
     with pytest.raises(DeasError, match=rf"{entry.name}: seed {SEEDS[1]}: malformed episode record"):
         evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     with pytest.raises(DeasError, match=r"nothing: no config.json and \*.safetensors"):
         folder_fingerprint(tmp_path / "nothing")
+
+
+def test_edited_records_fail_their_checksum_and_an_entry_without_one_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    cache = tmp_path / "evaluations"
+    spec = _spec(_critic(tmp_path / "critic", 0), ("base",), trace=False)
+    (before,), _, _, _ = evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    (entry,) = cache.glob("*.json")
+    good = json.loads(entry.read_text())
+    edited = json.loads(entry.read_text())
+    rec = edited["episodes"][str(SEEDS[0])]
+    rec["success"] = not rec["success"]  # what changed the printed table before entries were checked
+    entry.write_text(json.dumps(edited))
+    with pytest.raises(DeasError, match=rf"{entry.name}: the records of this evaluation cache entry do not match"):
+        evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    del good["checksum"]
+    entry.write_text(json.dumps(good))
+    with pytest.raises(DeasError, match=rf"{entry.name}: .* no checksum .*--add-checksums {cache}"):
+        evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    assert main(["--add-checksums", str(cache)]) == 0
+    assert "1 entry given a checksum" in capsys.readouterr().out and add_checksums(cache) == []
+    (again,), _, _, reused = evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
+    assert reused == ["base"] and again.successes == before.successes

@@ -123,16 +123,29 @@ def pool_threads(threads: int, workers: int, cpus: int | None = None) -> int:
 
 
 def _init(build: Callable[[Any], Any], arg: Any, threads: int) -> None:
+    """Build this worker's bench. What the build raises is kept and raised by the worker's first
+    job instead (:func:`_bench`), so it reaches the driver as that job's error, the worker's own
+    one line, rather than as a broken pool and a traceback printed by each worker."""
     import torch
 
+    _WORKER.clear()
     torch.set_num_threads(threads)
-    _WORKER["bench"] = build(arg)
+    try:
+        _WORKER["bench"] = build(arg)
+    except Exception as exc:
+        _WORKER["error"] = exc
+
+
+def _bench() -> Any:
+    if "error" in _WORKER:
+        raise _WORKER["error"]
+    return _WORKER["bench"]
 
 
 def _run(job: tuple[str, tuple[int, ...], bool]) -> list[EpisodeRecord]:
     """The records of one block of seeds of one method (V traced along them for the reference)."""
     method, seeds, trace = job
-    bench: Workbench = _WORKER["bench"]
+    bench: Workbench = _bench()
     runner = bench.runners[method]
     keep = trace and bench.trace_critic is not None
     out = []
@@ -161,7 +174,7 @@ def _run_episodes(seeds: tuple[int, ...]) -> list[Any]:
     """The episodes of ``seeds`` with the worker's (env, policy), each policy reseeded first (as ``collect`` does)."""
     from deas_vla.recipes.robosuite_env import run_episode
 
-    env, policy = _WORKER["bench"]
+    env, policy = _bench()
     out = []
     for seed in seeds:
         policy.reset(int(seed))

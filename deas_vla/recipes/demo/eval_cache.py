@@ -17,8 +17,11 @@ episode), which is what makes a seed's record reusable; a seed run again that co
 another outcome or length than its record stops the run with an error, since the evaluation is
 then not repeatable and no cached table can be trusted. Each entry is written atomically as soon as
 its method's last seed of the evaluation is done (an interrupted evaluation keeps the methods it
-finished). An entry that cannot be read, whose stored key differs from its file name's, or with
-a malformed seed record stops the run with an error naming the file (and the seed).
+finished). Each entry carries a checksum (sha256) of its records: one whose records do not
+match it (an edited or damaged file), one that cannot be read, whose stored key differs from its
+file name's, or with a malformed seed record stops the run with an error naming the file (and the
+seed). An entry without a checksum is refused too, with the command that adds one to records the
+user trusts (``python -m deas_vla.recipes.demo.eval_cache --add-checksums <run>/evaluations``).
 """
 
 from __future__ import annotations
@@ -38,6 +41,8 @@ from deas_vla.recipes.methods import EpisodeRecord, Method, policy_name, records
 from deas_vla.recipes.stats import MethodResult
 
 CACHE_DIR = "evaluations"
+#: the parts of an entry its checksum covers
+_CHECKED = ("method", "traced_by", "episodes")
 #: bump when the evaluation itself (episode loop, runners, selection) changes what an entry means
 FORMAT = 2
 #: the files of a policy or critic folder that decide what it does (not its logs or train records)
@@ -57,8 +62,34 @@ def folder_fingerprint(folder: str | Path) -> str:
     return h.hexdigest()
 
 
+def records_checksum(entry: dict[str, Any]) -> str:
+    """sha256 of an entry's records (method, tracing critic, episodes), as its JSON file holds them."""
+    from deas_vla.checkpoint import json_dumps
+
+    return hashlib.sha256(json_dumps({k: entry.get(k) for k in _CHECKED}, sort_keys=True).encode()).hexdigest()
+
+
+def add_checksums(folder: str | Path) -> list[Path]:
+    """Give every entry in ``folder`` that has no checksum one of its records as they are; returns
+    the files changed. Only for records you trust: the checksum vouches for whatever they hold."""
+    from deas_vla.checkpoint import atomic_write_json
+    from deas_vla.recipes.stage_cache import read_json
+
+    changed = []
+    for path in sorted(Path(folder).glob("*.json")):
+        entry = read_json(path, "an evaluation cache entry", "delete it to evaluate again")
+        if isinstance(entry, dict) and "checksum" not in entry:
+            entry["checksum"] = records_checksum(entry)
+            atomic_write_json(entry, path)
+            changed.append(path)
+    return changed
+
+
 def _reads_base_features(critic_dir: str) -> bool:
-    fp = json.loads((Path(critic_dir) / "config.json").read_text()).get("embedding_fingerprint") or {}
+    from deas_vla.recipes.stage_cache import read_json
+
+    config = read_json(Path(critic_dir) / "config.json", "the critic's config", f"delete {critic_dir} to train it again")
+    fp = config.get("embedding_fingerprint") or {}
     return fp.get("source") == "policy"
 
 
@@ -148,6 +179,17 @@ class EvalCache:
             raise DeasError(
                 f"{path}: unreadable evaluation cache entry ({exc}); delete it to evaluate again"
             ) from None
+        if "checksum" not in entry:
+            raise DeasError(
+                f"{path}: this evaluation cache entry carries no checksum of its records; if you trust them, "
+                f"add one with `python -m {__name__} --add-checksums {self.folder}`, else delete it to "
+                "evaluate again"
+            )
+        if entry["checksum"] != records_checksum(entry):
+            raise DeasError(
+                f"{path}: the records of this evaluation cache entry do not match their checksum (the file "
+                "was edited or damaged); delete it to evaluate again"
+            )
         if stored != json.loads(json.dumps(key)):
             raise DeasError(
                 f"{path}: this evaluation cache entry is not the evaluation its name says (its key "
@@ -202,6 +244,7 @@ class EvalCache:
             if rec["trace"] is None and str(e.seed) in episodes:
                 rec["trace"] = episodes[str(e.seed)].get("trace")
             episodes[str(e.seed)] = rec
+        entry["checksum"] = records_checksum(entry)
         self.folder.mkdir(parents=True, exist_ok=True)
         atomic_write_json(entry, path)
         return path
@@ -269,3 +312,28 @@ def evaluate_cached(
         traces = [np.asarray(e.trace, dtype=np.float64) for e in ref]
         trace_success = [e.success for e in ref]
     return out, traces, trace_success, [m.name for m in methods if not missing[m.name]]
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``python -m deas_vla.recipes.demo.eval_cache --add-checksums <run>/evaluations``."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description="the evaluation cache of a demo run")
+    parser.add_argument(
+        "--add-checksums",
+        metavar="FOLDER",
+        required=True,
+        help="give every entry in FOLDER without a checksum one of its records as they are",
+    )
+    args = parser.parse_args(argv)
+    try:
+        changed = add_checksums(args.add_checksums)
+    except DeasError as exc:
+        print(f"error: {exc}")
+        return 2
+    print(f"{len(changed)} entr{'y' if len(changed) == 1 else 'ies'} given a checksum in {args.add_checksums}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
