@@ -4,8 +4,12 @@ An embedding fingerprint (``source``, model hashes, layer, pooling, dtype, ``dim
 with every cache and critic checkpoint; two fingerprints describe the same features when
 :func:`fingerprint_mismatch` finds no difference, and :func:`check_fingerprint` turns a difference
 into one :class:`~deas_vla.errors.DeasError` line. :func:`file_digest` and :func:`array_digest`
-are the content hashes fingerprints are made of. This module imports nothing else of deas-vla's
-but its errors, so every other module may import it.
+are the content hashes fingerprints are made of. :func:`dataset_fingerprint` is the one record of
+which frames a dataset holds (counts, the (episode, frame) index, the actions), which the
+embedding cache and the scores of ``deas-vla score`` extend with what else they read;
+:func:`dataset_mismatch` says which part of two such records differs, and
+:func:`describe_encoder` names an embedding fingerprint in a message. This module imports nothing
+else of deas-vla's but its errors, so every other module may import it.
 """
 
 from __future__ import annotations
@@ -106,6 +110,61 @@ def text_digest(items: Any) -> str:
     for item in items:
         h.update(str(item).encode() + b"\0")
     return h.hexdigest()[:16]
+
+
+def row_index(rollouts: Any) -> tuple[np.ndarray, np.ndarray]:
+    """``(episode_index (T,), frame_index (T,))`` int64 of every row of a ``Rollouts``."""
+    episodes = np.repeat(rollouts.episode_index.astype(np.int64), rollouts.episode_lengths)
+    if rollouts.frame_index is not None:
+        frames = rollouts.frame_index.astype(np.int64)
+    else:
+        frames = np.arange(rollouts.num_frames, dtype=np.int64) - np.repeat(
+            rollouts.episode_starts, rollouts.episode_lengths
+        )
+    return episodes, frames
+
+
+def dataset_fingerprint(rollouts: Any, **parts: Any) -> dict[str, Any]:
+    """Which frames a ``Rollouts`` holds: format, counts, the hash of its (episode, frame) index,
+    its action key and the hash of its ``(T, A)`` actions (``source``, where it was read, is
+    informational); ``parts`` adds what else a user of the frames read (hashes of other columns)."""
+    episodes, frames = row_index(rollouts)
+    return {
+        "source": str(rollouts.source),
+        "format": rollouts.format,
+        "num_episodes": int(rollouts.num_episodes),
+        "num_frames": int(rollouts.num_frames),
+        "index_hash": array_digest(episodes, frames),
+        "action_key": rollouts.keys.get("action", "action"),
+        "action_hash": array_digest(np.asarray(rollouts.action, dtype=np.float32)),
+        **parts,
+    }
+
+
+def dataset_mismatch(expected: Mapping[str, Any], actual: Mapping[str, Any]) -> str | None:
+    """``None`` when two dataset fingerprints agree on every entry but ``source``, else the entries
+    that differ (nested records by dotted name), e.g. ``"labels.success_hash: 'ab..' vs 'cd..'"``."""
+    diffs: list[str] = []
+
+    def walk(a: Any, b: Any, name: str) -> None:
+        if isinstance(a, Mapping) and isinstance(b, Mapping):
+            for k in sorted(set(a) | set(b)):
+                if not name and k == "source":
+                    continue
+                walk(a.get(k, "<absent>"), b.get(k, "<absent>"), f"{name}.{k}" if name else str(k))
+        elif _normalise(a) != _normalise(b):
+            diffs.append(f"{name}: {a!r} vs {b!r}")
+
+    walk(expected, actual, "")
+    return "; ".join(diffs) if diffs else None
+
+
+def describe_encoder(fp: Mapping[str, Any] | None) -> str:
+    """An embedding fingerprint in a few words, e.g. ``"hf:HuggingFaceTB/SmolVLM-256M (dim 576)"``."""
+    if not fp:
+        return "no embedding"
+    name = fp.get("id") or fp.get("keys") or fp.get("key") or fp.get("path") or ""
+    return f"{fp.get('source')}:{name} (dim {fp.get('dim')})"
 
 
 def _normalise(value: Any) -> Any:

@@ -12,12 +12,20 @@ For every frame ``t`` of ``--dataset``, :func:`score_dataset` writes one row of
 
 The embeddings come exactly as in training, from the critic's fingerprint: a dataset column, a
 ``state:`` encoder (rebuilt from the dataset's keys), or ``--embeddings`` (a cache from
-``deas-vla embed``, refused when its encoder differs from the critic's). The file's metadata
-records the dataset's and the critic's fingerprints, so ``deas-vla finetune`` can refuse scores
-of another dataset or critic. ``--format lerobot-rabc`` also writes ``sarm_progress.parquet``
-(``index``, ``episode_index``, ``progress_sparse`` = V rescaled to [0, 1] over the dataset), the
-file LeRobot's RA-BC sample weighting reads (``lerobot-train --sample_weighting.type=rabc
+``deas-vla embed``, refused when its encoder differs from the critic's). ``--format lerobot-rabc``
+also writes ``sarm_progress.parquet`` (``index``, ``episode_index``, ``progress_sparse`` = V
+rescaled to [0, 1] over the dataset), the file LeRobot's RA-BC sample weighting reads
+(``lerobot-train --sample_weighting.type=rabc
 --sample_weighting.progress_path=<output>/sarm_progress.parquet``).
+
+Both parquet files carry, in their schema metadata, the critic's fingerprint and the dataset's:
+the frames and actions, the keys read, and hashes of everything the scores depend on (reward /
+success / done labels, the state values, the embedding's column, state keys or the cache's
+inputs), and ``scores.json`` lists every file written with its hash. So ``deas-vla finetune``
+refuses scores of another critic, of another dataset, or of a dataset relabelled or re-observed
+since (:func:`scores_mismatch`). The output folder is written whole beside ``--output`` and renamed
+into place, replacing a previous ``score`` output as a whole (no stale ``sarm_progress.parquet``);
+a folder inside a dataset, or one holding other files, is refused.
 """
 
 from __future__ import annotations
@@ -52,7 +60,8 @@ META_FILE = "scores.json"
 CONFIG_FILE = "score_config.json"
 METADATA_KEY = b"deas_vla.scores"
 FORMATS = ("deas", "lerobot-rabc")
-SCORES_VERSION = 1
+SCORES_VERSION = 2
+OUTPUT_FILES = (SCORES_FILE, RABC_FILE, META_FILE, CONFIG_FILE)
 
 
 @dataclass
@@ -109,39 +118,158 @@ def critic_fingerprint(critic_dir: str | Path, critic: Any) -> dict[str, Any]:
     }
 
 
-def dataset_fingerprint(rollouts: Any, index: np.ndarray) -> dict[str, Any]:
-    """What identifies the frames scores belong to: counts, the hash of (episode, frame) keys and of the
-    actions, and the global ``index`` range (``source`` is informational)."""
+def _digest(values: np.ndarray | None) -> str | None:
     from deas_vla.fingerprint import array_digest
 
-    episodes = np.repeat(rollouts.episode_index.astype(np.int64), rollouts.episode_lengths)
-    frames = (
-        rollouts.frame_index.astype(np.int64)
-        if rollouts.frame_index is not None
-        else np.arange(rollouts.num_frames) - np.repeat(rollouts.episode_starts, rollouts.episode_lengths)
+    return None if values is None else array_digest(values)
+
+
+def dataset_fingerprint(
+    rollouts: Any,
+    index: np.ndarray,
+    keys: dict[str, str | None] | None = None,
+    embedding: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """What identifies the frames scores belong to and everything the scores depend on.
+
+    :func:`deas_vla.fingerprint.dataset_fingerprint` (counts, (episode, frame) index, actions)
+    plus the global ``index`` range (``(T,)`` ``index``), ``keys`` (the key flags ``rollouts`` was
+    read with: action, state, reward, success, done; default the LeRobot defaults), ``labels``
+    (hashes of the reward / success / done columns and per-episode success) and ``inputs`` (the
+    hash of the ``(T, P)`` state and ``embedding``, what the critic's embedding was made from:
+    ``{"source": "column", "key", "hash"}``, ``{"source": "state", "keys", "hash"}``,
+    ``{"source": "cache", "inputs"}`` or ``{"source": None}``).
+    """
+    from deas_vla.data.keys import (
+        DEFAULT_DONE_KEY,
+        DEFAULT_REWARD_KEY,
+        DEFAULT_SUCCESS_KEY,
     )
-    return {
-        "source": str(rollouts.source),
-        "num_episodes": int(rollouts.num_episodes),
-        "num_frames": int(rollouts.num_frames),
-        "index_hash": array_digest(episodes, frames),
-        "action_key": rollouts.keys.get("action", "action"),
-        "action_hash": array_digest(np.ascontiguousarray(rollouts.action, dtype=np.float32)),
-        "index_min": int(index.min()),
-        "index_max": int(index.max()),
-    }
+    from deas_vla.fingerprint import dataset_fingerprint as frames_fingerprint
+
+    if keys is None:
+        keys = {
+            "action": rollouts.keys.get("action", DEFAULT_ACTION_KEY),
+            "state": rollouts.keys.get("state") or None,
+            "reward": DEFAULT_REWARD_KEY,
+            "success": DEFAULT_SUCCESS_KEY,
+            "done": DEFAULT_DONE_KEY,
+        }
+    return frames_fingerprint(
+        rollouts,
+        index_min=int(index.min()),
+        index_max=int(index.max()),
+        keys=dict(keys),
+        labels={
+            "reward_hash": _digest(rollouts.reward),
+            "success_hash": _digest(rollouts.success),
+            "done_hash": _digest(rollouts.done),
+            "episode_success_hash": _digest(rollouts.episode_success),
+        },
+        inputs={"state_hash": _digest(rollouts.state), "embedding": embedding or {"source": None}},
+    )
 
 
-def _short(fp: dict | None) -> str:
-    if not fp:
-        return "no embedding"
-    name = fp.get("key") or fp.get("keys") or fp.get("id") or fp.get("path") or ""
-    return f"{fp.get('source')}:{name} (dim {fp.get('dim')})"
+# What a differing fingerprint entry means, for the message that refuses stale scores.
+_CHANGED = {
+    "format": "the dataset format",
+    "num_episodes": "the episode count",
+    "num_frames": "the frame count",
+    "index_hash": "the (episode, frame) index",
+    "index_min": "the global index range",
+    "index_max": "the global index range",
+    "action_hash": "the actions",
+    "labels.reward_hash": "the rewards",
+    "labels.success_hash": "the success labels",
+    "labels.done_hash": "the done flags",
+    "labels.episode_success_hash": "the per-episode success",
+    "inputs.state_hash": "the state values",
+    "inputs.embedding.hash": "the embedding the critic reads",
+}
+
+
+def scores_mismatch(scores: Scores, dataset: str | Path, index: np.ndarray) -> str | None:
+    """``None`` when ``dataset`` (whose ``(T,)`` global ``index`` column is ``index``) still holds
+    what ``scores`` were computed from, else what differs, in words.
+
+    The dataset is read again with the keys the scores recorded, and every hash is compared: the
+    frames and actions, the labels (a relabelled ``next.success`` differs) and the critic's inputs
+    (state values, the embedding's column or state keys, or the embedding cache's inputs: camera
+    frames, instructions). Scores written before these hashes existed (version 1) are refused
+    with the command that writes them again.
+    """
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.fingerprint import dataset_mismatch
+
+    want = scores.meta.get("dataset") or {}
+    if scores.meta.get("version") != SCORES_VERSION or "keys" not in want:
+        raise DeasError(
+            f"--scores {scores.path}: written by an older deas-vla (scores version {scores.meta.get('version')}), "
+            "whose fingerprint does not cover the success labels and the critic's inputs; score the dataset "
+            f"again: {_rescore_hint(scores.path)}"
+        )
+    keys, emb = want["keys"], dict(want.get("inputs", {}).get("embedding") or {"source": None})
+    try:
+        r = load_rollouts(
+            dataset,
+            action_key=keys.get("action") or DEFAULT_ACTION_KEY,
+            state_key=keys.get("state"),
+            embedding_key=emb.get("key") if emb.get("source") == "column" else None,
+            reward_key=keys.get("reward"),
+            success_key=keys.get("success"),
+            done_key=keys.get("done"),
+        )
+    except DeasError as exc:
+        return f"it cannot be read with the keys the scores were computed with ({exc})"
+    if r.num_frames != len(index):
+        return f"{r.num_frames} frames, the scores' dataset had {want.get('num_frames')}"
+    actual_emb = dict(emb)
+    if emb.get("source") == "column":
+        actual_emb["hash"] = _digest(r.embedding)
+    elif emb.get("source") == "state":
+        try:
+            keyed = load_rollouts(
+                dataset,
+                action_key=keys.get("action") or DEFAULT_ACTION_KEY,
+                state_key=",".join(emb.get("keys") or []),
+                reward_key=None,
+                success_key=None,
+                done_key=None,
+            )
+        except DeasError as exc:
+            return f"the critic's state-encoder keys cannot be read ({exc})"
+        actual_emb["hash"] = _digest(keyed.state)
+    diff = dataset_mismatch(want, dataset_fingerprint(r, index, keys, actual_emb))
+    if diff is None and emb.get("source") == "cache":
+        from deas_vla.embeddings.cache import inputs_mismatch
+
+        diff = inputs_mismatch(emb.get("inputs") or {}, r)
+        if diff:
+            return f"the embedding cache's inputs changed since scoring: {diff}"
+    if diff is None:
+        return None
+    changed = sorted({_CHANGED.get(part.split(":")[0], part.split(":")[0]) for part in diff.split("; ")})
+    return f"{', '.join(changed)} differ ({diff})"
+
+
+def _rescore_hint(path: Path) -> str:
+    """The ``deas-vla score`` command that wrote ``path`` (from its ``score_config.json``), to rerun."""
+    cfg_file = Path(path).parent / CONFIG_FILE
+    try:
+        c = json.loads(cfg_file.read_text())
+        flags = " ".join(
+            f"--{k} {c[k]}" for k in ("dataset", "critic", "embeddings", "output", "format") if c.get(k)
+        )
+        return f"deas-vla score {flags}"
+    except (OSError, ValueError, TypeError, AttributeError):
+        return f"deas-vla score --dataset <dataset> --critic <critic> --output {Path(path).parent}"
 
 
 # ---- embeddings as in training ----------------------------------------------------------------------
-def _embedding(cfg: ScoreConfig, critic: Any, rollouts: Any) -> np.ndarray:
-    from deas_vla.fingerprint import check_fingerprint
+def _embedding(cfg: ScoreConfig, critic: Any, rollouts: Any) -> tuple[np.ndarray, dict[str, Any]]:
+    """``(embedding (T, D) float32, what it was made from)`` (the ``embedding`` record of
+    :func:`dataset_fingerprint`)."""
+    from deas_vla.fingerprint import check_fingerprint, describe_encoder
 
     fp = critic.config.embedding_fingerprint
     t = rollouts.num_frames
@@ -156,17 +284,22 @@ def _embedding(cfg: ScoreConfig, critic: Any, rollouts: Any) -> np.ndarray:
         check_fingerprint(
             fp,
             cache_fp,
-            f"--embeddings {cfg.embeddings} holds {_short(cache_fp)}, the critic {cfg.critic} was trained on "
-            f"{_short(fp)}",
+            f"--embeddings {cfg.embeddings} holds {describe_encoder(cache_fp)}, the critic {cfg.critic} was "
+            f"trained on {describe_encoder(fp)}",
             hint="embed the dataset with the critic's encoder",
         )
-        return np.asarray(emb, dtype=np.float32)
+        from deas_vla.embeddings.cache import cache_dataset
+
+        return np.asarray(emb, dtype=np.float32), {
+            "source": "cache",
+            "inputs": cache_dataset(cfg.embeddings)["inputs"],
+        }
     if fp is None:
         if cfg.embedding_key:
             raise DeasError(
                 f"--embedding-key {cfg.embedding_key}: the critic {cfg.critic} takes no embedding; drop it"
             )
-        return np.zeros((t, 0), dtype=np.float32)
+        return np.zeros((t, 0), dtype=np.float32), {"source": None}
     source = fp.get("source")
     if source == "column":
         key = fp.get("key")
@@ -182,7 +315,7 @@ def _embedding(cfg: ScoreConfig, critic: Any, rollouts: Any) -> np.ndarray:
             {"source": "column", "key": key, "dim": int(emb.shape[1])},
             f"{cfg.dataset}: column {key!r} is not what the critic {cfg.critic} was trained on",
         )
-        return np.asarray(emb, dtype=np.float32)
+        return np.asarray(emb, dtype=np.float32), {"source": "column", "key": key, "hash": _digest(emb)}
     if source == "state":
         from deas_vla.data.load import load_rollouts
         from deas_vla.embeddings.factory import encoder_from_fingerprint
@@ -201,9 +334,13 @@ def _embedding(cfg: ScoreConfig, critic: Any, rollouts: Any) -> np.ndarray:
             success_key=None,
             done_key=None,
         )
-        return np.asarray(keyed.state, dtype=np.float32)
+        return np.asarray(keyed.state, dtype=np.float32), {
+            "source": "state",
+            "keys": list(fp["keys"]),
+            "hash": _digest(keyed.state),
+        }
     raise DeasError(
-        f"the critic {cfg.critic} was trained on {_short(fp)} embeddings: pass --embeddings <cache> written "
+        f"the critic {cfg.critic} was trained on {describe_encoder(fp)} embeddings: pass --embeddings <cache> written "
         "by `deas-vla embed` with the same encoder on this dataset"
     )
 
@@ -241,7 +378,14 @@ def _load_rollouts(cfg: ScoreConfig, critic: Any):
             raise DeasError(
                 f"{cfg.dataset}: {name} key {key!r} has {dim} dims, the critic {cfg.critic} expects {want}"
             )
-    return rollouts, index
+    keys = {
+        "action": action_key,
+        "state": state_key or None,
+        "reward": cfg.reward_key,
+        "success": cfg.success_key,
+        "done": cfg.done_key,
+    }
+    return rollouts, index, keys
 
 
 def compute_scores(critic: Any, rollouts: Any, embedding: np.ndarray, batch_size: int = 4096, progress=False):
@@ -363,50 +507,96 @@ def rabc_progress(v: np.ndarray) -> np.ndarray:
     return (v - lo) / (hi - lo) if hi > lo else np.zeros_like(v, dtype=np.float64)
 
 
+def _dataset_holding(path: Path) -> Path | None:
+    """The LeRobot dataset folder (one with ``meta/info.json``) that ``path`` is or lies inside, if any."""
+    for folder in (path, *path.parents):
+        if (folder / "meta" / "info.json").is_file():
+            return folder
+    return None
+
+
+def check_output(out: Path, dataset: str | Path) -> None:
+    """Refuse an ``--output`` that is a file, lies inside a dataset, or holds files ``score`` did not write."""
+    resolved = out.resolve()
+    data = Path(dataset).resolve()
+    inside = _dataset_holding(resolved)
+    if inside is not None or resolved == data or (data.is_dir() and resolved.is_relative_to(data)):
+        raise DeasError(
+            f"--output {out}: lies inside the dataset {inside or data}; writing there would make it "
+            "unreadable (LeRobot reads every parquet under data/): choose a folder outside it"
+        )
+    if out.exists() and not out.is_dir():
+        raise DeasError(f"--output {out}: is a file, not a folder")
+    if out.is_dir():
+        other = sorted(p.name for p in out.iterdir() if p.name not in OUTPUT_FILES)
+        if other:
+            raise DeasError(
+                f"--output {out}: holds files `deas-vla score` did not write ({', '.join(other[:5])}"
+                f"{', ...' if len(other) > 5 else ''}); choose a new or empty folder"
+            )
+
+
 def score_dataset(cfg: ScoreConfig) -> Path:
     """Score every frame of ``cfg.dataset`` with ``cfg.critic``; returns the path of ``scores.parquet``.
 
-    Writes, each atomically, ``<output>/scores.parquet`` (columns in the module docstring; its
-    schema metadata holds the dataset's and critic's fingerprints), ``scores.json`` (the same
-    fingerprints and weight statistics), ``score_config.json`` (this config) and, with
-    ``format="lerobot-rabc"``, ``sarm_progress.parquet``. Raises :class:`DeasError` on bad input
-    (non-finite advantages, an embedding the critic was not trained on, out-of-range settings).
+    Writes ``<output>/scores.parquet`` (columns in the module docstring; its schema metadata
+    holds the dataset's and critic's fingerprints), ``scores.json`` (the same fingerprints, weight
+    statistics and the hash of every file written), ``score_config.json`` (this config) and, with
+    ``format="lerobot-rabc"``, ``sarm_progress.parquet`` (with the same metadata). The files are
+    written into a temporary folder beside ``output`` that replaces it once complete, so a failed
+    run (a full disk) leaves ``output`` as it was and a rerun leaves no file of the previous one.
+    Raises :class:`DeasError` on bad input (non-finite advantages, an embedding the critic was not
+    trained on, out-of-range settings, an output inside a dataset or holding other files).
     """
+    import shutil
+
     from deas_vla.checkpoint import atomic_write_json
     from deas_vla.critic import Critic
+    from deas_vla.fingerprint import file_digest
+    from deas_vla.staging import replace_folder, temporary_beside
 
     cfg.validate()
     out = Path(cfg.output)
-    if out.exists() and not out.is_dir():
-        raise DeasError(f"--output {out}: is a file, not a folder")
+    check_output(out, cfg.dataset)
     critic_dir = Path(cfg.critic)
     if not critic_dir.is_dir():
         raise DeasError(f"--critic {cfg.critic}: no such folder (train one with `deas-vla train-critic`)")
     critic = Critic.from_pretrained(critic_dir, device=cfg.device)
-    rollouts, index = _load_rollouts(cfg, critic)
-    emb = _embedding(cfg, critic, rollouts)
+    rollouts, index, keys = _load_rollouts(cfg, critic)
+    emb, emb_record = _embedding(cfg, critic, rollouts)
     q, v = compute_scores(critic, rollouts, emb, cfg.batch_size, cfg.progress)
     columns, summary = score_table(rollouts, index, q, v, cfg.beta, cfg.max_weight, cfg.positive_fraction)
     meta = {
         "version": SCORES_VERSION,
-        "dataset": dataset_fingerprint(rollouts, index),
+        "dataset": dataset_fingerprint(rollouts, index, keys, emb_record),
         "critic": critic_fingerprint(critic_dir, critic),
         **summary,
     }
-    out.mkdir(parents=True, exist_ok=True)
-    _write_parquet(columns, out / SCORES_FILE, meta)
-    if cfg.format == "lerobot-rabc":
-        _write_parquet(
-            {
-                "index": columns["index"],
-                "episode_index": columns["episode_index"],
-                "frame_index": columns["frame_index"],
-                "progress_sparse": rabc_progress(v),
-            },
-            out / RABC_FILE,
-        )
-    atomic_write_json(meta, out / META_FILE)
-    save_config(cfg, out / CONFIG_FILE)
+    tmp = temporary_beside(out, "score")
+    try:
+        tmp.mkdir()
+        _write_parquet(columns, tmp / SCORES_FILE, meta)
+        if cfg.format == "lerobot-rabc":
+            _write_parquet(
+                {
+                    "index": columns["index"],
+                    "episode_index": columns["episode_index"],
+                    "frame_index": columns["frame_index"],
+                    "progress_sparse": rabc_progress(v),
+                },
+                tmp / RABC_FILE,
+                {"version": SCORES_VERSION, "dataset": meta["dataset"], "critic": meta["critic"]},
+            )
+        meta["files"] = {p.name: file_digest(p) for p in sorted(tmp.iterdir())}
+        atomic_write_json(meta, tmp / META_FILE)
+        save_config(cfg, tmp / CONFIG_FILE)
+        replace_folder(tmp, out)  # a previous score output (check_output) is replaced as a whole
+    except OSError as exc:
+        raise DeasError(
+            f"--output {out}: cannot write the scores ({exc.strerror or exc}); nothing was written there"
+        ) from exc
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
     return out / SCORES_FILE
 
 
@@ -449,8 +639,26 @@ def read_scores(path: str | Path) -> Scores:
     ]
     if missing:
         raise DeasError(f"{file}: missing column(s) {missing}")
+    recorded = _recorded_files(file.parent / META_FILE) if file.name == SCORES_FILE else {}
+    if SCORES_FILE in recorded:
+        from deas_vla.fingerprint import file_digest
+
+        if recorded[SCORES_FILE] != file_digest(file):
+            raise DeasError(
+                f"{file}: not the scores.parquet that {file.parent / META_FILE} records (the folder mixes "
+                f"two `deas-vla score` runs); score again: {_rescore_hint(file)}"
+            )
     columns = {name: table.column(name).to_numpy(zero_copy_only=False) for name in table.column_names}
     return Scores(file, columns, meta)
+
+
+def _recorded_files(meta_file: Path) -> dict[str, str]:
+    """``{file name: hash}`` that a ``scores.json`` lists (empty when there is none, or it is older)."""
+    try:
+        files = json.loads(meta_file.read_text()).get("files")
+    except (OSError, ValueError, AttributeError):
+        return {}
+    return files if isinstance(files, dict) else {}
 
 
 # ---- CLI ----------------------------------------------------------------------------------------

@@ -336,3 +336,145 @@ def test_an_embedding_the_critic_was_not_trained_on_is_refused(scored):
     )
     with pytest.raises(DeasError, match="takes no embedding"):
         score_dataset(bad)
+
+
+# ---- the output folder and what each file belongs to (issue 31, cases 1-3) ------------------------------
+def _rewrite_column(root, column: str, change) -> None:
+    """Rewrite ``column`` of every data parquet file of a LeRobot v3 folder with ``change(values)``."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    for f in sorted((root / "data").rglob("*.parquet")):
+        t = pq.read_table(f)
+        values = change(t.column(column).to_pylist())
+        i = t.column_names.index(column)
+        pq.write_table(t.set_column(i, t.schema.field(i), pa.array(values, type=t.schema.field(i).type)), f)
+
+
+def test_output_inside_a_dataset_is_refused(scored, capsys):
+    import shutil
+
+    from deas_vla.cli import main
+    from deas_vla.data.load import load_rollouts
+
+    root, episodes, tmp, cfg, path = scored
+    copy = tmp / "inside"
+    shutil.copytree(root, copy)
+    chunk = next((copy / "data").iterdir())
+    for output in (chunk, copy, copy / "meta" / "scores"):
+        capsys.readouterr()
+        args = ["score", "--dataset", str(copy), "--critic", str(tmp / "critic"), "--output", str(output)]
+        assert main([*args, "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "lies inside the dataset" in err[0] and str(copy) in err[0], err
+    assert not (chunk / "scores.parquet").exists() and not (copy / "meta" / "scores").exists()
+    assert load_rollouts(copy).num_frames == sum(len(e["action"]) for e in episodes)  # still readable
+
+
+def test_rescoring_replaces_the_folder_and_every_file_names_its_critic_and_dataset(scored):
+    import dataclasses
+
+    import pyarrow.parquet as pq
+
+    from deas_vla.fingerprint import file_digest
+    from deas_vla.score import RABC_FILE, read_scores, score_dataset
+
+    root, episodes, tmp, cfg, path = scored
+    out = tmp / "rescored"
+    first = score_dataset(dataclasses.replace(cfg, output=str(out)))
+    assert (out / RABC_FILE).is_file()
+    rabc_meta = json_meta(out / RABC_FILE)
+    assert rabc_meta["critic"] == read_scores(first).meta["critic"]
+    assert rabc_meta["dataset"] == read_scores(first).meta["dataset"]
+    # the same folder again without --format lerobot-rabc: the old progress file goes with the old run
+    score_dataset(dataclasses.replace(cfg, output=str(out), format="deas"))
+    assert sorted(p.name for p in out.iterdir()) == ["score_config.json", "scores.json", "scores.parquet"]
+    files = __import__("json").loads((out / "scores.json").read_text())["files"]
+    assert files == {"scores.parquet": file_digest(out / "scores.parquet")}
+    assert not list(tmp.glob(".rescored.score-*"))  # no temporary folder left
+    # a scores.parquet from another run dropped beside another run's scores.json is refused
+    other = tmp / "other"
+    score_dataset(dataclasses.replace(cfg, output=str(other), beta=0.5))
+    (out / "scores.parquet").write_bytes((other / "scores.parquet").read_bytes())
+    with pytest.raises(DeasError, match="mixes two `deas-vla score` runs"):
+        read_scores(out)
+    assert pq.read_table(other / "scores.parquet").num_rows == read_scores(other).num_frames
+    # a folder holding files score did not write is refused, untouched
+    (other / "notes.txt").write_text("mine")
+    with pytest.raises(DeasError, match=r"holds files `deas-vla score` did not write \(notes.txt\)"):
+        score_dataset(dataclasses.replace(cfg, output=str(other)))
+    assert (other / "notes.txt").read_text() == "mine"
+
+
+def json_meta(parquet) -> dict:
+    import json
+
+    import pyarrow.parquet as pq
+
+    from deas_vla.score import METADATA_KEY
+
+    return json.loads(pq.read_schema(parquet).metadata[METADATA_KEY])
+
+
+def test_scores_of_a_relabelled_or_reobserved_dataset_do_not_match(scored):
+    import json
+    import shutil
+
+    from deas_vla.score import read_scores, scores_mismatch
+
+    root, episodes, tmp, cfg, path = scored
+    s = read_scores(path)
+    index = s.columns["index"]
+    same = tmp / "same"
+    shutil.copytree(root, same)
+    assert scores_mismatch(s, same, index) is None
+    relabelled = tmp / "relabelled"
+    shutil.copytree(root, relabelled)
+    _rewrite_column(relabelled, "next.success", lambda v: [not x for x in v])
+    assert "the success labels differ" in scores_mismatch(s, relabelled, index)
+    shifted = tmp / "shifted"
+    shutil.copytree(root, shifted)
+    _rewrite_column(shifted, "observation.state", lambda v: [[x + 0.5 for x in row] for row in v])
+    assert "the state values differ" in scores_mismatch(s, shifted, index)
+    rewarded = tmp / "rewarded"
+    shutil.copytree(root, rewarded)
+    _rewrite_column(rewarded, "next.reward", lambda v: [2.0 * x + 1.0 for x in v])
+    assert "the rewards differ" in scores_mismatch(s, rewarded, index)
+    # a version-1 scores file (fingerprint of index and actions only) is refused with the command to redo it
+    old = tmp / "old"
+    shutil.copytree(path.parent, old)
+    meta = read_scores(old).meta
+    meta["version"] = 1
+    meta["dataset"] = {k: meta["dataset"][k] for k in ("source", "num_frames", "index_hash", "action_hash")}
+    from deas_vla.score import _write_parquet
+
+    columns = dict(read_scores(old).columns)
+    _write_parquet(columns, old / "scores.parquet", meta)
+    (old / "scores.json").write_text(json.dumps(meta))
+    with pytest.raises(DeasError, match=r"older deas-vla \(scores version 1\).*deas-vla score --dataset"):
+        scores_mismatch(read_scores(old), same, index)
+
+
+def test_a_failed_write_leaves_no_output_folder(scored, tmp_path):
+    import resource
+    import subprocess
+    import sys
+
+    root, episodes, tmp, cfg, path = scored
+    out = tmp_path / "limited" / "scores"
+    code = (
+        "import sys; from deas_vla.cli import main; "
+        f"sys.exit(main(['score', '--dataset', {str(root)!r}, '--critic', {str(tmp / 'critic')!r}, "
+        f"'--output', {str(out)!r}, '--no-progress']))"
+    )
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=limit, timeout=300
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
+    assert lines[0].startswith(f"error: --output {out}: cannot write the scores (File too large)"), lines
+    assert not out.exists() and list(out.parent.iterdir()) == []

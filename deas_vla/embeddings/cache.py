@@ -48,7 +48,14 @@ from deas_vla.data.episodes import Rollouts
 from deas_vla.data.keys import check_finite
 from deas_vla.embeddings.base import Encoder
 from deas_vla.errors import DeasError
-from deas_vla.fingerprint import array_digest, check_fingerprint, text_digest
+from deas_vla.fingerprint import (
+    array_digest,
+    check_fingerprint,
+    dataset_fingerprint,
+    describe_encoder,
+    row_index,
+    text_digest,
+)
 
 CACHE_FORMAT = "deas-vla-embedding-cache"
 CACHE_VERSION = 2
@@ -86,34 +93,6 @@ _INPUT_NAMES = {
 
 
 # ---- fingerprints ---------------------------------------------------------------------------------
-def row_index(rollouts: Rollouts) -> tuple[np.ndarray, np.ndarray]:
-    """``(episode_index (T,), frame_index (T,))`` int64 of every row of ``rollouts``."""
-    episodes = np.repeat(rollouts.episode_index.astype(np.int64), rollouts.episode_lengths)
-    if rollouts.frame_index is not None:
-        frames = rollouts.frame_index.astype(np.int64)
-    else:
-        frames = np.concatenate([np.arange(n, dtype=np.int64) for n in rollouts.episode_lengths])
-    return episodes, frames
-
-
-def dataset_fingerprint(rollouts: Rollouts, inputs: dict[str, Any]) -> dict[str, Any]:
-    """What identifies the dataset a cache belongs to (``source`` is informational).
-
-    ``inputs`` is :func:`inputs_fingerprint` of what the encoder reads.
-    """
-    episodes, frames = row_index(rollouts)
-    return {
-        "source": str(rollouts.source),
-        "format": rollouts.format,
-        "num_episodes": rollouts.num_episodes,
-        "num_frames": rollouts.num_frames,
-        "index_hash": array_digest(episodes, frames),
-        "action_key": rollouts.keys.get("action", "action"),
-        "action_hash": array_digest(rollouts.action.astype(np.float32)),
-        "inputs": inputs,
-    }
-
-
 def inputs_fingerprint(source: _Source, state_keys: Sequence[str], reads_task: bool) -> dict[str, Any]:
     """Hashes of everything an encoder reads from the dataset, in (episode, frame) order.
 
@@ -158,6 +137,12 @@ def _write_streamed(
                 written += data.nbytes
             fh.flush()
             os.fsync(fh.fileno())
+    except OSError as exc:
+        tmp.unlink(missing_ok=True)
+        raise DeasError(
+            f"{path}: cannot write ({exc.strerror or exc}); the shards are kept: free space (or raise the "
+            "file-size limit) and rerun with --resume"
+        ) from exc
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -440,10 +425,11 @@ def resolve_split(num_shards: int | None, shard_index: int | None) -> tuple[int,
         return launched or (1, 0)
     if num_shards is None or shard_index is None:
         raise DeasError("--num-shards and --shard-index go together (e.g. --num-shards 4 --shard-index 0)")
-    if num_shards < 1 or not 0 <= shard_index < num_shards:
+    if num_shards < 1:
+        raise DeasError(f"--num-shards must be >= 1, got {num_shards}")
+    if not 0 <= shard_index < num_shards:
         raise DeasError(
-            f"--shard-index must be in 0..{num_shards - 1} and --num-shards >= 1, got --num-shards "
-            f"{num_shards} --shard-index {shard_index}"
+            f"--shard-index must be in 0..{num_shards - 1} for --num-shards {num_shards}, got {shard_index}"
         )
     if launched is not None and launched != (num_shards, shard_index):
         raise DeasError(
@@ -504,7 +490,6 @@ def write_embedding_cache(
     it (its siblings started it); otherwise an unfinished cache needs ``resume``, which works with
     any process count. More processes than shards is refused.
     """
-    from safetensors.numpy import save_file
     from tqdm.auto import tqdm
 
     from deas_vla.data.load import load_rollouts
@@ -526,7 +511,9 @@ def write_embedding_cache(
     # checks camera keys and hashes the inputs before anything is written
     source = _Source(dataset, rollouts, encoder.image_keys, encoder.history)
     enc_fp = encoder.fingerprint
-    ds_fp = dataset_fingerprint(rollouts, inputs_fingerprint(source, encoder.state_keys, encoder.reads_task))
+    ds_fp = dataset_fingerprint(
+        rollouts, inputs=inputs_fingerprint(source, encoder.state_keys, encoder.reads_task)
+    )
     plan = _plan_shards(rollouts.episode_lengths, shard_frames)
     if not (out / META_FILE).is_file():
         if k > len(plan):
@@ -558,9 +545,12 @@ def write_embedding_cache(
                 "processes": k,
             }
             (out / SHARD_DIR).mkdir(exist_ok=True)
-            index = out / f".{INDEX_FILE}.{os.getpid()}.tmp"
-            save_file({"episode_index": episodes, "frame_index": frames}, str(index))
-            os.replace(index, out / INDEX_FILE)
+            _save_tensors(
+                {"episode_index": episodes, "frame_index": frames},
+                out / INDEX_FILE,
+                out / f".{INDEX_FILE}.{os.getpid()}.tmp",
+                "nothing else was written",
+            )
             atomic_write_json(meta, out / META_FILE)
         else:
             meta = _open_for_writing(out, enc_fp, ds_fp)
@@ -629,7 +619,7 @@ def write_embedding_cache(
             check_finite(
                 values,
                 TENSOR_NAME,
-                f"encoder {_short(enc_fp)} on {dataset}",
+                f"encoder {describe_encoder(enc_fp)} on {dataset}",
                 row_episode[rows],
                 row_frame[rows],
             )
@@ -638,11 +628,26 @@ def write_embedding_cache(
             bar.update(len(tasks))
         path = out / shard["file"]
         tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        save_file({TENSOR_NAME: np.concatenate(parts)}, str(tmp))
-        os.replace(tmp, path)
+        _save_tensors({TENSOR_NAME: np.concatenate(parts)}, path, tmp, "the shards written so far are kept")
     bar.close()
     _finish(out, meta, rollouts, say)
     return out
+
+
+def _save_tensors(tensors: dict[str, np.ndarray], path: Path, tmp: Path, kept: str) -> None:
+    """Write ``tensors`` to ``tmp`` and rename it to ``path``; a write that fails (a full disk, a
+    file-size limit) leaves no file and is one DeasError naming ``path`` and saying what is ``kept``."""
+    from safetensors.numpy import save_file
+
+    try:
+        save_file(tensors, str(tmp))
+        os.replace(tmp, path)
+    except Exception as exc:  # safetensors reports a failed write as its own SafetensorError
+        tmp.unlink(missing_ok=True)
+        raise DeasError(
+            f"{path}: cannot write ({str(exc).strip() or type(exc).__name__}); {kept}: free space (or raise "
+            "the file-size limit) and rerun with --resume"
+        ) from exc
 
 
 def _finish(out: Path, meta: dict, rollouts: Rollouts, say: Callable[[str], None]) -> bool:
@@ -711,8 +716,8 @@ def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict) -> dict:
     check_fingerprint(
         meta["encoder"],
         enc_fp,
-        f"{out}: refusing to mix embeddings: the cache holds encoder {_short(meta['encoder'])}, this run "
-        f"uses {_short(enc_fp)}",
+        f"{out}: refusing to mix embeddings: the cache holds encoder {describe_encoder(meta['encoder'])}, this run "
+        f"uses {describe_encoder(enc_fp)}",
         hint=hint,
     )
     diff = _dataset_mismatch(meta["dataset"], ds_fp)
@@ -722,11 +727,6 @@ def _open_for_writing(out: Path, enc_fp: dict, ds_fp: dict) -> dict:
             f"{ds_fp['source']} ({diff}); choose another --output or delete {out}"
         )
     return meta
-
-
-def _short(fp: dict) -> str:
-    name = fp.get("id") or fp.get("keys") or fp.get("key") or ""
-    return f"{fp.get('source')}:{name} (dim {fp.get('dim')})"
 
 
 # ---- reading --------------------------------------------------------------------------------------
@@ -783,7 +783,7 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
                 f"{cache_dir}: the cache belongs to another dataset ({ds['source']}): same episodes and "
                 f"frames as {rollouts.source} but different '{ds['action_key']}' values"
             )
-    diff = _inputs_mismatch(ds["inputs"], _current_inputs(ds["inputs"], rollouts))
+    diff = inputs_mismatch(ds["inputs"], rollouts)
     if diff:
         raise DeasError(
             f"{cache_dir}: the cache was computed from other observations than {rollouts.source} holds now "
@@ -793,6 +793,17 @@ def load_embedding_cache(cache_dir: str | Path, rollouts: Rollouts) -> tuple[np.
         r = slice(*s["rows"])
         _check_cached(emb[r], cache_dir / EMBEDDINGS_FILE, index["episode_index"][r], index["frame_index"][r])
     return (emb if rows is None else np.asarray(emb[rows])), dict(meta["encoder"])
+
+
+def cache_dataset(cache_dir: str | Path) -> dict[str, Any]:
+    """The dataset fingerprint a cache recorded (``meta.json``'s ``dataset``, every field checked)."""
+    return dict(_read_meta(Path(cache_dir))["dataset"])
+
+
+def inputs_mismatch(recorded: dict[str, Any], rollouts: Rollouts) -> str | None:
+    """Which of the encoder inputs a cache recorded (its dataset fingerprint's ``inputs``)
+    ``rollouts.source`` holds differently now, in words; ``None`` when they all agree."""
+    return _inputs_mismatch(recorded, _current_inputs(recorded, rollouts))
 
 
 def _read_index(path: Path, num_frames: int) -> dict[str, np.ndarray]:
@@ -927,7 +938,7 @@ def run(cfg: EmbedConfig) -> int:
     )
     meta = _read_meta(out)
     if meta["complete"]:
-        print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {_short(meta['encoder'])})")
+        print(f"embeddings: {out} ({meta['num_frames']} frames x {meta['dim']}, {describe_encoder(meta['encoder'])})")
     return 0
 
 
