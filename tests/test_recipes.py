@@ -331,9 +331,12 @@ def test_report_table_and_plots(tmp_path: Path) -> None:
     rec = json.loads(paths["results"].read_text())
     assert [r["method"] for r in rec["results"]] == ["base", "deas-greedy"]
     assert rec["results"][1]["ci95"][0] < 0.9 < rec["results"][1]["ci95"][1]
-    assert rec["value_auroc_by_step"]["0"] == {"auroc": 1.0, "episodes": 2}
+    first = rec["value_auroc_by_step"]["0"]
+    assert (first["auroc"], first["episodes"], first["successes"]) == (1.0, 2, 1)
+    assert first["interval"][0] < 0.5 < first["interval"][1] == 1.0  # 2 episodes: a perfect ranking says little
     assert rec["value_auroc_by_step"]["32"]["episodes"] == 1 and "48" in rec["value_auroc_by_step"]
     md = paths["report"].read_text()
+    assert "t=0: 1.000 [0.21, 1.00] (2 episodes)" in md and "t=32: n/a (1 episodes)" in md
     assert "success_rates.png" in md and "value_traces.png" in md and "a note" in md
     # 10 episodes, 4 discordant: no true difference reaches 80% power (all 4 the same way give p 0.125)
     assert rec["detectable_vs_base"] == {"deas-greedy": None} and "deas-greedy none" in md

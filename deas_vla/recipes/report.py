@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from deas_vla.metrics import auroc
+from deas_vla.diagnostics import fmt, fmt_interval, ranking
 from deas_vla.recipes.stats import MethodResult, comparisons, detectable_difference, format_p, paired_against
 
 
@@ -197,9 +197,13 @@ def write_report(
             "",
         ]
     if v_auroc:
-        parts = ", ".join(f"t={t}: {a['auroc']:.3f} ({a['episodes']} episodes)" for t, a in v_auroc.items())
+        parts = ", ".join(
+            f"t={t}: {fmt(a['auroc'])}{fmt_interval(a['interval'])} ({a['episodes']} episodes)"
+            for t, a in v_auroc.items()
+        )
         md += [
-            f"AUROC of V(s_t) for the eventual success of the base-policy episodes still running at step t: {parts}.",
+            f"AUROC of V(s_t) for the eventual success of the base-policy episodes still running at step t, "
+            f"with its 95% interval: {parts}.",
             "",
         ]
     if notes:
@@ -230,14 +234,15 @@ def value_auroc_by_step(
     traces: Sequence[np.ndarray], successes: Sequence[bool], steps: Sequence[int] = (0, 16, 32, 48)
 ) -> dict[int, dict[str, float]]:
     """How well ``V(s_t)`` predicts each episode's eventual success, at a few steps ``t`` (episodes
-    that already ended before ``t`` are left out): ``{t: {"auroc", "episodes"}}``."""
-    out: dict[int, dict[str, float]] = {}
+    that already ended before ``t`` are left out): ``{t: {"auroc", "interval", "episodes",
+    "successes"}}`` (:func:`deas_vla.diagnostics.ranking`)."""
+    out: dict[int, dict[str, Any]] = {}
     for t in steps:
         keep = [i for i, tr in enumerate(traces) if len(tr) > t]
         if not keep:
             continue
         labels = np.asarray([bool(successes[i]) for i in keep])
-        out[int(t)] = {"auroc": auroc(np.array([traces[i][t] for i in keep]), labels), "episodes": len(keep)}
+        out[int(t)] = ranking(np.array([traces[i][t] for i in keep]), labels)
     return out
 
 

@@ -327,8 +327,12 @@ DERIVED_FILE = "deas_derived.json"
 
 
 def _derived_done(dst: Path, record: dict[str, Any]) -> bool:
+    """Whether ``dst`` was derived as ``record`` says (an unreadable record: it is derived again)."""
     path = dst / "meta" / DERIVED_FILE
-    return path.is_file() and json.loads(path.read_text()) == record
+    try:
+        return path.is_file() and json.loads(path.read_text()) == record
+    except (OSError, UnicodeDecodeError, ValueError):
+        return False
 
 
 def _finish_derived(tmp: Path, dst: Path, record: dict[str, Any]) -> Path:
