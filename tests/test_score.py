@@ -478,3 +478,28 @@ def test_a_failed_write_leaves_no_output_folder(scored, tmp_path):
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr[-2000:]
     assert lines[0].startswith(f"error: --output {out}: cannot write the scores (File too large)"), lines
     assert not out.exists() and list(out.parent.iterdir()) == []
+
+
+def test_finetune_refuses_scores_of_a_relabelled_copy(scored):
+    """Case 3 end to end: the scores match the dataset they were written for, and a copy whose
+    ``next.success`` was relabelled since is refused by finetune's weighting, naming what changed."""
+    import shutil
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from deas_vla.finetune import FinetuneConfig
+    from deas_vla.finetune.frame_weights import dataset_weights
+
+    root, episodes, tmp, cfg, path = scored
+    weights, _ = dataset_weights(
+        FinetuneConfig(dataset=[str(root)], scores=[str(path.parent)]), [LeRobotDataset("deas/any", root=root)]
+    )
+    assert len(weights[0]) == sum(len(e["action"]) for e in episodes)
+    copy = tmp / "relabelled_for_finetune"
+    shutil.copytree(root, copy)
+    _rewrite_column(copy, "next.success", lambda v: [not x for x in v])
+    with pytest.raises(DeasError, match=r"no longer matches --dataset .*: the success labels differ"):
+        dataset_weights(
+            FinetuneConfig(dataset=[str(copy)], scores=[str(path.parent)]),
+            [LeRobotDataset("deas/any", root=copy)],
+        )

@@ -96,7 +96,7 @@ def dataset_weights(
 ) -> tuple[list[np.ndarray], list[dict[str, Any]]]:
     """Per dataset, ``(N_k,)`` float64 weights (scores matched to their dataset; experts ``expert_weight``)."""
     from deas_vla.data.load import load_rollouts
-    from deas_vla.score import critic_fingerprint, dataset_fingerprint, read_scores
+    from deas_vla.score import critic_fingerprint, dataset_fingerprint, read_scores, scores_mismatch
 
     scores = [read_scores(p) for p in cfg.scores]
     critic_fp = None
@@ -151,6 +151,12 @@ def dataset_weights(
         if s.num_frames != len(datasets[k]):
             raise DeasError(
                 f"--scores {s.path} has {s.num_frames} rows, --dataset {cfg.dataset[k]} has {len(datasets[k])} frames"
+            )
+        stale = scores_mismatch(s, cfg.dataset[k], dataset_index(datasets[k]))
+        if stale:
+            raise DeasError(
+                f"--scores {s.path} no longer matches --dataset {cfg.dataset[k]}: {stale}; score it again with "
+                "`deas-vla score`"
             )
         assigned[k] = s
 
