@@ -46,3 +46,9 @@ def bellman_target(
     ``discount`` is ``gamma2^H * (1 - terminal)`` per sample; all three are ``(B,)``.
     """
     return chunk_return + discount * next_value
+
+
+def best_chunk_bootstrap(next_q: torch.Tensor) -> torch.Tensor:
+    """QC's bootstrap ``max_k min_e Qbar_e(s_{t+H}, o^k)`` (paper Sec. 3.1's SMDP update, its max over
+    options taken over the actor's K chunks; clipped double Q over the E heads): ``(E, B, K) -> (B,)``."""
+    return next_q.min(0).values.max(-1).values

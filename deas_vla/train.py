@@ -2,7 +2,10 @@
 
 The config (:class:`TrainConfig`), the data preparation (:func:`prepare_data`) and the loop
 (:func:`train_critic`); the update itself is :class:`deas_vla.objective.Learner`, the held-out
-diagnostics are :mod:`deas_vla.diagnostics`.
+diagnostics are :mod:`deas_vla.diagnostics`. ``--bootstrap`` picks the Bellman target: DEAS's
+``V(s_{t+H})`` (``value``, the default) or the QC baseline's best of the actor's chunks at
+``s_{t+H}`` (``policy-max``), read from a chunk table (``--policy-chunks``, a
+:class:`PolicyChunks` file; :mod:`deas_vla.recipes.qc` writes one from a policy).
 
 Runs through Hugging Face accelerate (``accelerate launch -m deas_vla.cli train-critic ...`` for
 several GPUs; a plain call runs on one device or the CPU). Resumable: ``--resume`` restores weights,
@@ -15,6 +18,7 @@ last finite checkpoint; a second run on the same ``--output`` is refused while t
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -26,6 +30,7 @@ import torch
 
 from deas_vla.checkpoint import (
     RunFolder,
+    atomic_save_safetensors,
     atomic_write_json,
     load_checkpoint,
     optimizer_from_tensors,
@@ -39,7 +44,8 @@ from deas_vla.data.options import DatasetOptions
 from deas_vla.data.rewards import REWARD_MODES, TERMINAL_RULES, Labels, label_rewards
 from deas_vla.diagnostics import flat_scalars, heldout_diagnostics, plot_diagnostics, summary_line
 from deas_vla.errors import DeasError
-from deas_vla.objective import Learner
+from deas_vla.fingerprint import array_digest
+from deas_vla.objective import BOOTSTRAPS, Learner
 from deas_vla.scalars import ScalarLog
 from deas_vla.support import SUPPORT_TYPES, data_centric_support, return_factor, universal_support
 
@@ -78,6 +84,15 @@ class TrainConfig(DatasetOptions):
     v_min: float | None = option(None, help="explicit support minimum (overrides --support)")
     v_max: float | None = option(None, help="explicit support maximum (overrides --support)")
     target_update: float = option(0.005, help="Polyak rate of the target Q")
+    bootstrap: str = option(
+        "value",
+        help="Bellman target: value = DEAS's V(s_{t+H}); policy-max = QC's best of the actor's chunks at "
+        "s_{t+H} (needs --policy-chunks)",
+        choices=BOOTSTRAPS,
+    )
+    policy_chunks: str | None = option(
+        None, help="the actor's chunk table for --bootstrap policy-max (a policy_chunks.safetensors file)"
+    )
     val_fraction: float = option(0.1, help="fraction of episodes held out for diagnostics")
     seed: int = option(0, help="random seed")
     save_every: int = option(1000, help="checkpoint every N steps")
@@ -118,6 +133,12 @@ class TrainConfig(DatasetOptions):
                 raise DeasError(f"{flag} {why}, got {getattr(self, flag[2:].replace('-', '_'))}")
         if self.reward not in REWARD_MODES:
             raise DeasError(f"--reward must be one of {list(REWARD_MODES)}, got {self.reward!r}")
+        if self.bootstrap not in BOOTSTRAPS:
+            raise DeasError(f"--bootstrap must be one of {list(BOOTSTRAPS)}, got {self.bootstrap!r}")
+        if self.bootstrap == "policy-max" and not self.policy_chunks:
+            raise DeasError("--bootstrap policy-max needs --policy-chunks (the actor's chunk table)")
+        if self.bootstrap != "policy-max" and self.policy_chunks:
+            raise DeasError(f"--policy-chunks is read by --bootstrap policy-max only, not {self.bootstrap!r}")
         if self.support not in SUPPORT_TYPES:
             raise DeasError(f"--support must be one of {list(SUPPORT_TYPES)}, got {self.support!r}")
         if (self.v_min is None) != (self.v_max is None):
@@ -138,8 +159,18 @@ class TrainConfig(DatasetOptions):
 
 
 CONFIG_FILE = "train_config.json"
-# Fields that may differ between a run and its resumption (a moved run folder is fine too).
-_RESUMABLE_CHANGES = {"steps", "resume", "progress", "save_every", "eval_every", "log_every", "output"}
+# Fields that may differ between a run and its resumption (a moved run folder is fine too; a moved
+# chunk table is compared by its content digest instead of its path).
+_RESUMABLE_CHANGES = {
+    "steps",
+    "resume",
+    "progress",
+    "save_every",
+    "eval_every",
+    "log_every",
+    "output",
+    "policy_chunks",
+}
 # Fields holding paths: compared resolved, so `./data` and `data/` are the same dataset.
 _PATH_FIELDS = ("dataset", "embeddings")
 
@@ -263,21 +294,146 @@ def prepare_data(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Prepared
     )
 
 
+# ---- the actor's chunk table (--bootstrap policy-max) -----------------------------------------------
+def frames_digest(data: PreparedData) -> str:
+    """A digest of the dataset's states, actions and episode starts: which frames a chunk table indexes."""
+    return array_digest(data.train.state.numpy(), data.train.action.numpy(), np.asarray(data.episode_starts))
+
+
+@dataclass
+class PolicyChunks:
+    """The actor's ``K`` chunks at frames of one dataset: QC's bootstrap candidates.
+
+    Attributes:
+        frames: ``(N,)`` int64 dataset rows, increasing.
+        chunks: ``(N, K, H, A)`` float32, the actor's chunks at those frames.
+        info: what made them (``policy``, ``samples``, ``horizon``, ``seed``...), plus ``dataset``
+            (:func:`frames_digest` of the dataset) and ``digest`` (of ``frames`` and ``chunks``),
+            which :meth:`load` checks.
+
+    Saved as one safetensors file (tensors ``frames`` and ``chunks``, ``info`` as JSON metadata).
+    """
+
+    frames: torch.Tensor
+    chunks: torch.Tensor
+    info: dict[str, Any]
+
+    def save(self, path: str | Path) -> Path:
+        info = {**self.info, "digest": array_digest(self.frames.numpy(), self.chunks.numpy())}
+        atomic_save_safetensors(
+            {"frames": self.frames, "chunks": self.chunks}, path, metadata={"info": json.dumps(info)}
+        )
+        self.info = info
+        return Path(path)
+
+    @classmethod
+    def read_info(cls, path: str | Path) -> dict[str, Any]:
+        """The ``info`` of the table at ``path`` without reading its tensors."""
+        from safetensors import safe_open
+
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                info = json.loads((f.metadata() or {})["info"])
+        except FileNotFoundError:
+            raise DeasError(f"--policy-chunks {path}: no such file") from None
+        except (KeyError, ValueError, TypeError) as exc:
+            raise DeasError(f"--policy-chunks {path}: no chunk table info ({exc})") from exc
+        except Exception as exc:  # safetensors' own errors (truncated, not a safetensors file)
+            raise DeasError(f"--policy-chunks {path}: not a readable chunk table ({exc})") from exc
+        if not isinstance(info, dict) or not isinstance(info.get("digest"), str):
+            raise DeasError(f"--policy-chunks {path}: its info has no digest")
+        return info
+
+    @classmethod
+    def load(cls, path: str | Path) -> PolicyChunks:
+        """Read and check a table: shapes, dtypes, finite values and its content digest."""
+        from safetensors.torch import load_file
+
+        info = cls.read_info(path)
+        try:
+            tensors = load_file(str(path))
+        except Exception as exc:
+            raise DeasError(f"--policy-chunks {path}: not a readable chunk table ({exc})") from exc
+        frames, chunks = tensors.get("frames"), tensors.get("chunks")
+        if frames is None or chunks is None:
+            raise DeasError(f"--policy-chunks {path}: needs tensors 'frames' and 'chunks', has {sorted(tensors)}")
+        if frames.dtype != torch.int64 or frames.ndim != 1:
+            raise DeasError(f"--policy-chunks {path}: 'frames' must be (N,) int64, got {tuple(frames.shape)} {frames.dtype}")
+        if chunks.dtype != torch.float32 or chunks.ndim != 4 or chunks.shape[0] != len(frames) or chunks.shape[1] < 1:
+            raise DeasError(
+                f"--policy-chunks {path}: 'chunks' must be ({len(frames)}, K >= 1, H, A) float32, "
+                f"got {tuple(chunks.shape)} {chunks.dtype}"
+            )
+        if array_digest(frames.numpy(), chunks.numpy()) != info["digest"]:
+            raise DeasError(f"--policy-chunks {path}: its tensors do not match its digest (edited or damaged)")
+        if not bool(torch.isfinite(chunks).all()):
+            raise DeasError(f"--policy-chunks {path}: non-finite actions in 'chunks'")
+        if len(frames) > 1 and not bool((frames[1:] > frames[:-1]).all()):
+            raise DeasError(f"--policy-chunks {path}: 'frames' must be increasing")
+        return cls(frames, chunks, info)
+
+    def lookup_for(self, data: PreparedData, path: str | Path) -> PolicyChunkLookup:
+        """Check the table fits ``data`` (same dataset, ``H``, ``A``, every frame a training chunk
+        starts at or bootstraps from) and return the per-batch lookup."""
+        index = data.train
+        frames_total = index.state.shape[0]
+        if self.info.get("dataset") != frames_digest(data):
+            raise DeasError(
+                f"--policy-chunks {path}: made for another dataset (its frames digest {self.info.get('dataset')!r}, "
+                f"this dataset's {frames_digest(data)!r}); rebuild it for this dataset"
+            )
+        _, _, h, a = self.chunks.shape
+        if (h, a) != (index.horizon, index.action.shape[1]):
+            raise DeasError(
+                f"--policy-chunks {path}: chunks of H = {h} and A = {a}, this run needs H = {index.horizon} "
+                f"(--horizon) and A = {index.action.shape[1]}"
+            )
+        if len(self.frames) and (int(self.frames[0]) < 0 or int(self.frames[-1]) >= frames_total):
+            raise DeasError(f"--policy-chunks {path}: frames outside the dataset's 0..{frames_total - 1}")
+        position = torch.full((frames_total,), -1, dtype=torch.int64)
+        position[self.frames] = torch.arange(len(self.frames))
+        needed = torch.unique(torch.cat([index.rows, index.next_rows]))
+        missing = needed[position[needed] < 0]
+        if len(missing):
+            raise DeasError(
+                f"--policy-chunks {path}: no chunks at {len(missing)} of the {len(needed)} frames training needs "
+                f"(first: frame {int(missing[0])}); build the table with the same --seed, --val-fraction and --horizon"
+            )
+        return PolicyChunkLookup(self.chunks, position[index.rows], position[index.next_rows])
+
+
+@dataclass
+class PolicyChunkLookup:
+    """The actor's chunks of every training chunk's ``s_t`` and ``s_{t+H}``: table rows per chunk."""
+
+    chunks: torch.Tensor
+    now: torch.Tensor
+    next: torch.Tensor
+
+    def gather(self, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, K, H, A)`` chunks at ``s_t`` and at ``s_{t+H}`` of the training chunks ``idx`` ``(B,)``."""
+        return self.chunks[self.now[idx]], self.chunks[self.next[idx]]
+
+
 # ---- the loop -----------------------------------------------------------------------------------
 def train_critic(cfg: TrainConfig, rollouts: Rollouts | None = None) -> Path:
-    """Train a DEAS critic as configured; returns the folder holding ``config.json`` + ``model.safetensors``.
+    """Train a critic as configured (DEAS, or QC with ``bootstrap="policy-max"``); returns the folder
+    holding ``config.json`` + ``model.safetensors``.
 
     ``rollouts`` trains on data already in memory instead of reading ``cfg.dataset``.
     """
     from accelerate import Accelerator
 
     cfg.validate(require_dataset=rollouts is None)
+    settings = cfg.to_dict()
+    if cfg.bootstrap == "policy-max":  # the table by its content: a moved or renamed copy resumes
+        settings["policy_chunks_digest"] = PolicyChunks.read_info(cfg.policy_chunks)["digest"]
     accelerator = Accelerator()
     with RunFolder(
         cfg.output,
         "train-critic",
         CONFIG_FILE,
-        cfg.to_dict(),
+        settings,
         cfg.resume,
         _RESUMABLE_CHANGES,
         _PATH_FIELDS,
@@ -306,16 +462,22 @@ def _train(cfg: TrainConfig, run: RunFolder, accelerator, rollouts: Rollouts | N
             "use --reward success-cost (default) or gamma1 == gamma2"
         )
 
-    metadata = {
-        "expectile": cfg.expectile,
-        **{
-            f"{group}_parts": parts
-            for group in ("action", "state")
-            if rollouts_from_disk and (parts := cfg.modality_parts(group))
-        },
-    }
+    lookup = None
+    if cfg.bootstrap == "value":
+        metadata: dict[str, Any] = {"expectile": cfg.expectile}
+    else:
+        table = PolicyChunks.load(cfg.policy_chunks)
+        lookup = table.lookup_for(data, cfg.policy_chunks)
+        metadata = {"objective": "qc", "qc_policy_chunks": int(table.chunks.shape[1])}
+        log(
+            f"deas-vla: bootstrap from the best of {table.chunks.shape[1]} actor chunks "
+            f"({table.info.get('policy', 'policy')}) at {len(table.frames)} frames"
+        )
+    for group in ("action", "state"):
+        if rollouts_from_disk and (parts := cfg.modality_parts(group)):
+            metadata[f"{group}_parts"] = parts
     critic = new_critic(cfg, data, metadata)
-    learner = Learner(critic, cfg.expectile)
+    learner = Learner(critic, cfg.expectile, cfg.bootstrap)
     optimizer = torch.optim.AdamW(
         [p for p in learner.parameters() if p.requires_grad], lr=cfg.lr, weight_decay=cfg.weight_decay
     )
@@ -339,8 +501,10 @@ def _train(cfg: TrainConfig, run: RunFolder, accelerator, rollouts: Rollouts | N
     # the first step whose loss is not finite, kept on the device (no host sync per step)
     first_bad = torch.full((), -1, dtype=torch.long, device=device)
     while step < cfg.steps:
-        batch = data.train.sample(cfg.batch_size, generator).to(device)
-        loss, stats = learner(batch)
+        idx = torch.randint(len(data.train), (cfg.batch_size,), generator=generator)
+        batch = data.train.gather(idx).to(device)
+        actor = () if lookup is None else tuple(t.to(device, non_blocking=True) for t in lookup.gather(idx))
+        loss, stats = learner(batch, *actor)
         first_bad = torch.where((first_bad < 0) & ~torch.isfinite(loss.detach()), step + 1, first_bad)
         optimizer.zero_grad(set_to_none=True)
         accelerator.backward(loss)
