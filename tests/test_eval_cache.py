@@ -238,3 +238,13 @@ def test_edited_records_fail_their_checksum_and_an_entry_without_one_is_refused(
     assert "1 entry given a checksum" in capsys.readouterr().out and add_checksums(cache) == []
     (again,), _, _, reused = evaluate_cached(cache, build_workbench, spec, SEEDS, progress=False)
     assert reused == ["base"] and again.successes == before.successes
+
+
+def test_a_critic_cut_short_is_the_workers_one_error_not_a_broken_pool(tmp_path: Path) -> None:
+    critic = Path(_critic(tmp_path / "critic", 0))
+    weights = critic / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[:100])
+    spec = _spec(str(critic), ("base", "deas-base"), trace=False)
+    with pytest.raises(DeasError, match=r"model\.safetensors") as info:  # raised in each worker's build
+        evaluate_cached(tmp_path / "evaluations", build_workbench, spec, SEEDS, workers=2, progress=False)
+    assert "BrokenProcessPool" not in repr(info.value) and "\n" not in str(info.value)
