@@ -2,7 +2,8 @@
 
 ``encoder_from_spec("state:observation.environment_state", dataset=...)``,
 ``encoder_from_spec("HuggingFaceTB/SmolVLM-256M-Instruct", dataset=...)`` or a model folder,
-``encoder_from_spec("policy:<checkpoint>")``; ``write_embedding_cache(dataset, encoder, output)``
+``encoder_from_spec("policy:<checkpoint>")``, ``encoder_from_spec("efficientnet-lite0", dataset=...)``
+(frozen ImageNet features); ``write_embedding_cache(dataset, encoder, output)``
 and ``load_embedding_cache(cache_dir, rollouts) -> (embeddings (T, D), fingerprint)``.
 Importing this package loads neither transformers nor lerobot.
 """

@@ -6,8 +6,9 @@ Its :attr:`~Encoder.fingerprint` is a JSON-able dict that says exactly which fea
 ``dim``). ``deas-vla embed`` stores it beside the cached features, the critic checkpoint records it,
 and the sampler refuses to feed a critic features with another fingerprint.
 
-The encoders live in :mod:`~deas_vla.embeddings.state`, :mod:`~deas_vla.embeddings.hf` and
-:mod:`~deas_vla.embeddings.policy`; :mod:`deas_vla.embeddings.factory` builds one from a spec or
+The encoders live in :mod:`~deas_vla.embeddings.state`, :mod:`~deas_vla.embeddings.hf`,
+:mod:`~deas_vla.embeddings.efficientnet` and :mod:`~deas_vla.embeddings.policy`;
+:mod:`deas_vla.embeddings.factory` builds one from a spec or
 a fingerprint. This module imports none of them.
 """
 

@@ -6,6 +6,8 @@ Specs, as ``deas-vla embed --encoder SPEC`` takes them (:func:`encoder_from_spec
   (:class:`~deas_vla.embeddings.state.StateEncoder`);
 * ``policy:<checkpoint folder>`` - the policy's own backbone features through its adapter's
   ``embed(obs)`` (:class:`~deas_vla.embeddings.policy.PolicyEncoder`);
+* ``efficientnet-lite0`` - frozen ImageNet EfficientNet-Lite0 features of each camera, weights
+  shipped in a pip package (:class:`~deas_vla.embeddings.efficientnet.EfficientNetEncoder`);
 * anything else - a Hugging Face hub id or a local model folder
   (:class:`~deas_vla.embeddings.hf.HFEncoder`).
 
@@ -35,7 +37,7 @@ def encoder_from_spec(
     local_files_only: bool = False,
     processor_kwargs: Mapping[str, Any] | None = None,
 ) -> Encoder:
-    """Build an encoder from ``<hub id | folder | policy:<checkpoint> | state:key1,key2>``.
+    """Build an encoder from ``<hub id | folder | policy:<checkpoint> | state:key1,key2 | efficientnet-lite0>``.
 
     Args:
         spec: see the module docstring.
@@ -68,6 +70,10 @@ def encoder_from_spec(
         from deas_vla.embeddings.policy import PolicyEncoder
 
         return PolicyEncoder.from_checkpoint(spec[len("policy:") :], image_keys=image_keys, device=device)
+    if spec == "efficientnet-lite0" and not Path(spec).is_dir():
+        from deas_vla.embeddings.efficientnet import EfficientNetEncoder
+
+        return EfficientNetEncoder(image_keys or (), device=device, dtype=dtype)
     from deas_vla.embeddings.hf import HFEncoder
 
     if not image_keys:
@@ -89,7 +95,7 @@ def encoder_from_spec(
 def encoder_from_fingerprint(fingerprint: Mapping[str, Any], *, device: str | None = None) -> Encoder:
     """Rebuild the encoder a fingerprint describes, so a sampler can embed observations itself.
 
-    Works for ``state`` encoders and for ``hf`` encoders whose model is in a local folder (the
+    Works for ``state`` and ``efficientnet`` encoders and for ``hf`` encoders whose model is in a local folder (the
     fingerprint's ``path``) or in the Hugging Face cache; a Hugging Face model runs on ``device``
     (default: cuda when available) in the precision the fingerprint records, whatever the machine.
     The rebuilt encoder's fingerprint must equal the recorded one (same config, weights, processor
@@ -118,6 +124,11 @@ def encoder_from_fingerprint(fingerprint: Mapping[str, Any], *, device: str | No
             dtype=dtype,
             local_files_only=True,
         )
+    elif source == "efficientnet":
+        from deas_vla.embeddings.efficientnet import EfficientNetEncoder
+
+        image_keys, dtype = _fields(fingerprint, "image_keys", "dtype")
+        encoder = EfficientNetEncoder(image_keys, device=device, dtype=dtype)
     elif source == "policy":
         raise DeasError(
             "these embeddings come from a policy backbone; the sampler computes them with the "
@@ -126,7 +137,7 @@ def encoder_from_fingerprint(fingerprint: Mapping[str, Any], *, device: str | No
     else:
         raise DeasError(
             f"cannot rebuild an encoder for embedding source {source!r} (fingerprint {dict(fingerprint)}); "
-            "known sources: 'hf', 'state', 'policy'"
+            "known sources: 'hf', 'state', 'efficientnet', 'policy'"
         )
     check_fingerprint(
         fingerprint, encoder.fingerprint, "the rebuilt encoder differs from the recorded fingerprint"
