@@ -154,8 +154,9 @@ def critic_line(run: DemoRun, name: str) -> str:
         else "the object poses (observation.environment_state)"
     )
     reward = str(read_heldout(folder).get("reward") or tc["reward"]).split(":")[0]
+    horizon = f" H={tc['horizon']}" if kind.chunk else ""
     return (
-        f"{kind.label} H={tc['horizon']} on {critic_input}, gamma1={tc['gamma1']}, gamma2={tc['gamma2']}, "
+        f"{kind.label}{horizon} on {critic_input}, gamma1={tc['gamma1']}, gamma2={tc['gamma2']}, "
         f"expectile {tc['expectile']}, {reward} reward, {trained}"
     )
 
