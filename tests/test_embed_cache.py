@@ -621,3 +621,52 @@ def test_launcher_rank_is_the_split_and_flags_must_agree(monkeypatch) -> None:
     assert resolve_split(2, 1) == (2, 1)
     with pytest.raises(DeasError, match="this is process 1 of 2 of a launcher"):
         resolve_split(4, 0)
+
+
+def test_split_flags_out_of_range_name_the_flag_that_is_wrong() -> None:
+    from deas_vla.embeddings.cache import resolve_split
+
+    with pytest.raises(DeasError, match=r"^--num-shards must be >= 1, got 0$"):
+        resolve_split(0, 0)
+    with pytest.raises(DeasError, match=r"^--shard-index must be in 0..2 for --num-shards 3, got 3$"):
+        resolve_split(3, 3)
+
+
+def test_a_file_size_limit_while_writing_a_shard_is_one_error_and_resume_finishes(tmp_path) -> None:
+    """`ulimit -f` (RLIMIT_FSIZE) that the index and meta.json fit under but a shard does not: one
+    error line naming the shard, no partial file, and --resume without the limit completes the cache."""
+    import resource
+    import subprocess
+    import sys
+
+    from deas_vla.data.synthetic import write_synthetic_lerobot_v3
+
+    root = write_synthetic_lerobot_v3(tmp_path / "rollouts", 4, max_steps=60, seed=0)
+    frames = load_rollouts(root).num_frames
+    out = tmp_path / "cache"
+    argv = [
+        "embed",
+        "--dataset",
+        str(root),
+        "--encoder",
+        "state:observation.state,observation.environment_state",  # 6 floats a frame: 24 bytes
+        "--output",
+        str(out),
+    ]
+    limit = 20 * frames  # above the index (16 bytes a frame), below the shard
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    code = f"import sys; from deas_vla.cli import main; sys.exit(main({argv!r}))"
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=limited, timeout=300
+    )
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
+    assert proc.returncode == 2 and len(errors) == 1 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    shard = out / "shards" / "shard-00000.safetensors"
+    assert errors[0].startswith(f"error: {shard}: cannot write (") and "rerun with --resume" in errors[0]
+    assert (out / "index.safetensors").is_file() and not list((out / "shards").iterdir())
+    assert main([*argv, "--resume"]) == 0
+    emb, _ = load_embedding_cache(out, load_rollouts(root))
+    assert emb.shape == (frames, 6)

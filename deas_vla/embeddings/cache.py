@@ -606,30 +606,32 @@ def write_embedding_cache(
         desc="embed" if k == 1 else f"embed {me}/{k}",
         disable=not progress,
     )
-    for shard in todo:
-        parts, row = [], shard["rows"][0]
-        for images, tasks, state in source.batches(*shard["episodes"], batch_size):
-            emb = encoder.encode(images, tasks, state)
-            if emb.ndim != 2 or emb.shape != (len(tasks), dim):
-                raise DeasError(
-                    f"encoder returned {tuple(emb.shape)} for {len(tasks)} frames, expected (B, {dim})"
+    try:
+        for shard in todo:
+            parts, row = [], shard["rows"][0]
+            for images, tasks, state in source.batches(*shard["episodes"], batch_size):
+                emb = encoder.encode(images, tasks, state)
+                if emb.ndim != 2 or emb.shape != (len(tasks), dim):
+                    raise DeasError(
+                        f"encoder returned {tuple(emb.shape)} for {len(tasks)} frames, expected (B, {dim})"
+                    )
+                values = emb.detach().to("cpu", torch.float32).numpy()
+                rows = slice(row, row + len(tasks))
+                check_finite(
+                    values,
+                    TENSOR_NAME,
+                    f"encoder {describe_encoder(enc_fp)} on {dataset}",
+                    row_episode[rows],
+                    row_frame[rows],
                 )
-            values = emb.detach().to("cpu", torch.float32).numpy()
-            rows = slice(row, row + len(tasks))
-            check_finite(
-                values,
-                TENSOR_NAME,
-                f"encoder {describe_encoder(enc_fp)} on {dataset}",
-                row_episode[rows],
-                row_frame[rows],
-            )
-            parts.append(values)
-            row += len(tasks)
-            bar.update(len(tasks))
-        path = out / shard["file"]
-        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-        _save_tensors({TENSOR_NAME: np.concatenate(parts)}, path, tmp, "the shards written so far are kept")
-    bar.close()
+                parts.append(values)
+                row += len(tasks)
+                bar.update(len(tasks))
+            path = out / shard["file"]
+            tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+            _save_tensors({TENSOR_NAME: np.concatenate(parts)}, path, tmp, "the shards written so far are kept")
+    finally:
+        bar.close()  # before any error line, so it starts a line of its own
     _finish(out, meta, rollouts, say)
     return out
 
