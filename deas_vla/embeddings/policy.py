@@ -1,8 +1,8 @@
 """The policy's own backbone features as the critic's embedding, through its adapter's ``embed(obs)``.
 
 Training on these features and feeding the same ones at inference is what the DEAS paper does
-(SmolVLA / pi0: the VLM prefix; GR00T: backbone features after its own ``vlln`` +
-``vl_self_attention``; Diffusion: its global conditioning). The fingerprint is exactly the
+(SmolVLA / pi0: the VLM prefix; GR00T, Isaac-GR00T's or LeRobot's ``groot`` port: backbone
+features after its own ``vlln`` + ``vl_self_attention``; Diffusion: its global conditioning). The fingerprint is exactly the
 adapter's ``embedding_fingerprint()``, so a critic trained on a cache of these features is accepted
 by ``ValueGuidedSampler`` for the same policy and refused for another.
 
@@ -15,6 +15,7 @@ other observation layouts (GR00T's ``video.<k>`` / ``state.<k>``) pass ``obs_bui
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -87,7 +88,13 @@ class PolicyEncoder(Encoder):
         """Load a LeRobot policy checkpoint folder (``config.json``, ``model.safetensors`` and its processors)."""
         folder = Path(path).expanduser()
         if not (folder / "config.json").is_file():
-            raise DeasError(f"policy:{path}: not a LeRobot policy checkpoint folder (no config.json)")
+            raise DeasError(
+                f"{folder / 'config.json'}: not found (policy:{path} is not a LeRobot policy checkpoint folder)"
+            )
+        if _config_type(folder / "config.json") == "groot":
+            from deas_vla.adapters.lerobot_groot import check_groot_checkpoint
+
+            check_groot_checkpoint(folder)
         factory = require("lerobot.policies.factory", "lerobot", "policy:<checkpoint> encoders")
         configs = require("lerobot.configs.policies", "lerobot", "policy:<checkpoint> encoders")
         try:
@@ -148,6 +155,15 @@ class PolicyEncoder(Encoder):
         """The adapter's ``embed(obs)`` on a raw observation (before the policy's preprocessor): ``(B, D)``."""
         out = self.adapter.embed(obs)
         return torch.as_tensor(out).float()
+
+
+def _config_type(file: Path) -> str | None:
+    """The ``type`` of a LeRobot config.json (``None`` when it cannot be read; LeRobot then says why)."""
+    try:
+        data = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None
+    return data.get("type") if isinstance(data, dict) else None
 
 
 def _lerobot_inputs(adapter: Any) -> dict[str, tuple[str, tuple[int, ...]]]:
