@@ -17,6 +17,7 @@ import sys
 import threading
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
@@ -108,16 +109,7 @@ def _log(line: str) -> None:
 
 
 def serve_gr00t(cfg: ServeConfig, stop: threading.Event) -> int:
-    from deas_vla.critic import Critic
-    from deas_vla.sampler import ValueGuidedSampler
-    from deas_vla.serve.gr00t import (
-        Gr00tService,
-        bind,
-        connect_upstream,
-        is_address,
-        load_policy,
-        serve_forever,
-    )
+    from deas_vla.serve.gr00t import bind
     from deas_vla.serve.wire import Limits
 
     limits = Limits(
@@ -126,6 +118,21 @@ def serve_gr00t(cfg: ServeConfig, stop: threading.Event) -> int:
         max_rows=cfg.max_rows,
         max_n=cfg.max_n,
     )
+    ctx, sock, port = bind(
+        cfg.host, 5555 if cfg.port is None else cfg.port, limits
+    )  # a taken port fails first
+    try:
+        return _serve_gr00t(cfg, stop, limits, sock, port)
+    finally:
+        sock.close()
+        ctx.term()
+
+
+def _serve_gr00t(cfg: ServeConfig, stop: threading.Event, limits: Any, sock: Any, port: int) -> int:
+    from deas_vla.critic import Critic
+    from deas_vla.sampler import ValueGuidedSampler
+    from deas_vla.serve.gr00t import Gr00tService, connect_upstream, is_address, load_policy, serve_forever
+
     critic_dir = Path(cfg.critic).expanduser()
     if not critic_dir.is_dir():
         raise DeasError(f"{critic_dir}: --critic is not a folder (written by `deas-vla train-critic`)")
@@ -150,7 +157,6 @@ def serve_gr00t(cfg: ServeConfig, stop: threading.Event) -> int:
     except DeasError as exc:
         raise DeasError(f"{critic_dir / 'config.json'}: does not fit --policy {cfg.policy}: {exc}") from exc
     service = Gr00tService(sampler, token=cfg.token, limits=limits, log=_log)
-    ctx, sock, port = bind(cfg.host, 5555 if cfg.port is None else cfg.port, limits)
     _warn_exposed(cfg)
     print(
         f"serving GR00T {service.api} ({sampler.adapter.name}, best of n = {sampler.n}) on tcp://{cfg.host}:{port}",
@@ -159,8 +165,6 @@ def serve_gr00t(cfg: ServeConfig, stop: threading.Event) -> int:
     try:
         serve_forever(service, sock, stop)
     finally:
-        sock.close()
-        ctx.term()
         if upstream is not None:
             upstream.close()
     print(f"stopped after {service.requests} request(s)", flush=True)

@@ -51,7 +51,7 @@ import numpy as np
 import torch
 
 from deas_vla.errors import DeasError
-from deas_vla.serve.wire import Limits, ModalityConfig, WireError, decode, encode
+from deas_vla.serve.wire import ZIP_MAGIC, Limits, ModalityConfig, WireError, decode, encode
 
 API_FORMAT = {"N1.5": "msgpack", "N1.6+": "msgpack-numpy"}
 UNAUTHORIZED = "Unauthorized: Invalid API token"
@@ -180,7 +180,7 @@ class Gr00tService:
     def handle(self, raw: bytes) -> bytes:
         """One request's bytes -> the reply's bytes (errors become ``{"error": ...}`` replies)."""
         self.requests += 1
-        fmt = API_FORMAT[self.api]
+        fmt = "torch" if raw[:4] == ZIP_MAGIC else API_FORMAT[self.api]
         try:
             request, got = decode(raw, self.limits)
             fmt = got or fmt
@@ -357,13 +357,18 @@ class _Upstream:
             raise DeasError(f"the GR00T server at {self.address} answered {endpoint!r}: {value['error']}")
         return value, fmt
 
+    modality: dict[str, ModalityConfig] | None = None
+
     def get_modality_config(self) -> dict[str, ModalityConfig]:
-        value, _ = self.call("get_modality_config")
-        if not isinstance(value, Mapping):
-            raise DeasError(
-                f"the GR00T server at {self.address} answered get_modality_config with {value!r:.100}"
-            )
-        return dict(value)
+        """The upstream's modality configs (asked once, when connecting)."""
+        if self.modality is None:
+            value, _ = self.call("get_modality_config")
+            if not isinstance(value, Mapping):
+                raise DeasError(
+                    f"the GR00T server at {self.address} answered get_modality_config with {value!r:.100}"
+                )
+            self.modality = dict(value)
+        return dict(self.modality)
 
     def close(self) -> None:
         self._sock.close()
@@ -420,6 +425,7 @@ def connect_upstream(address: str, timeout_s: float, token: str | None, limits: 
     cls = UpstreamN16 if fmt == "msgpack-numpy" else UpstreamN15
     client = cls(url, timeout_s, token, limits)
     client.fmt = "msgpack-numpy" if cls is UpstreamN16 else "msgpack"
+    client.modality = dict(config)
     return client
 
 

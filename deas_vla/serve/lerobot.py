@@ -105,9 +105,18 @@ def safe_loads(data: bytes, expect: type, what: str) -> Any:
 
 def admit_deas() -> list[str]:
     """Import the plugin and add ``deas`` to LeRobot's own ``SUPPORTED_POLICIES`` list (in place)."""
-    from deas_vla.guided import _plugin
+    from deas_vla.errors import require
 
-    _plugin()
+    require("lerobot", "lerobot", "deas-vla serve --protocol lerobot")
+    try:
+        import lerobot_policy_deas  # noqa: F401  (registers the 'deas' config and policy classes)
+    except ModuleNotFoundError as exc:
+        if exc.name != "lerobot_policy_deas":
+            raise
+        raise DeasError(
+            "deas-vla serve --protocol lerobot needs the lerobot_policy_deas plugin: pip install -e "
+            "./lerobot_policy_deas (from the deas-vla repository; `make setup` installs it)"
+        ) from exc
     from lerobot.async_inference import constants
 
     if "deas" not in constants.SUPPORTED_POLICIES:
