@@ -1,0 +1,191 @@
+"""Fine-tuning methods that turn the critic into weights: advantage conditioning (RECAP-style) on real
+LeRobot Diffusion / ACT / SmolVLA policies, its processor step saved and loaded by LeRobot, and its
+bad input."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from deas_vla import DeasError
+
+pytest.importorskip("lerobot")
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _train_batch(policy, batch: int = 4, seed: int = 1) -> dict[str, torch.Tensor]:
+    """A raw training batch as LeRobotDataset + collate give it (observation history, action chunk, pads)."""
+    cfg = policy.config
+    g = torch.Generator().manual_seed(seed)
+    steps = int(getattr(cfg, "n_obs_steps", 1) or 1)
+    out: dict[str, torch.Tensor] = {}
+    for key, ft in cfg.input_features.items():
+        shape = (batch, steps, *ft.shape) if steps > 1 else (batch, *ft.shape)
+        out[key] = torch.rand(shape, generator=g) if "image" in key else torch.randn(shape, generator=g)
+    horizon = int(getattr(cfg, "horizon", None) or cfg.chunk_size)
+    out["action"] = torch.randn(batch, horizon, cfg.output_features["action"].shape[0], generator=g)
+    out["action_is_pad"] = torch.zeros(batch, horizon, dtype=torch.bool)
+    return out
+
+
+def _last_obs(batch: dict[str, torch.Tensor], steps: int) -> dict[str, torch.Tensor]:
+    return {k: (v[:, -1] if steps > 1 else v) for k, v in batch.items() if k.startswith("observation.")}
+
+
+@pytest.mark.parametrize("kind", ["diffusion", "act"])
+def test_zero_initialised_state_feature_leaves_the_base_outputs_unchanged(kind):
+    from deas_vla.conditioning import LABEL_KEY, insert_step, widened_policy
+    from tests.fixtures.tiny_models import make_act, make_diffusion
+
+    base, pre, _ = make_diffusion() if kind == "diffusion" else make_act()
+    cond_pre = insert_step(copy.deepcopy(pre), "state")
+    batch = _train_batch(base)
+    wide = widened_policy(base, cond_pre, batch)
+    state = wide.config.input_features["observation.state"].shape[0]
+    assert state == base.config.input_features["observation.state"].shape[0] + 1
+    base.eval(), wide.eval()
+    steps = int(getattr(base.config, "n_obs_steps", 1) or 1)
+    for label in (1.0, 0.0):  # either label: the base's outputs, before any training
+        obs = _last_obs(batch, steps)
+        base.reset(), wide.reset()
+        torch.manual_seed(5)
+        want = base.select_action(pre(dict(obs)))
+        torch.manual_seed(5)
+        got = wide.select_action(cond_pre({**obs, LABEL_KEY: torch.full((len(want),), label)}))
+        assert torch.allclose(got, want, atol=1e-6), float((got - want).abs().max())
+        torch.manual_seed(3)
+        loss_base = base.forward(pre(dict(batch)))[0]
+        torch.manual_seed(3)
+        loss_wide = wide.forward(cond_pre({**batch, LABEL_KEY: torch.full((4,), label)}))[0]
+        assert abs(float(loss_base.detach()) - float(loss_wide.detach())) < 1e-6
+    # the label's columns are the only new weights, and they are zero
+    have = base.state_dict()
+    grown = [k for k, v in wide.state_dict().items() if v.shape != have[k].shape]
+    assert grown
+    for k in grown:
+        w = wide.state_dict()[k]
+        zero_cols = (w.reshape(w.shape[0], w.shape[1], -1).abs().amax(dim=(0, 2)) == 0).sum()
+        assert int(zero_cols) == w.shape[1] - have[k].shape[1]
+    # and they learn: one gradient step makes the two labels act differently
+    wide.train()
+    opt = torch.optim.SGD(wide.parameters(), lr=1.0)
+    flags = torch.tensor([1.0, 0.0, 1.0, 0.0])
+    torch.manual_seed(7)
+    wide.forward(cond_pre({**batch, LABEL_KEY: flags}))[0].backward()
+    params = dict(wide.named_parameters())
+    assert all(float(params[k].grad.abs().sum()) > 0 for k in grown)
+    opt.step()
+    wide.eval()
+    obs = _last_obs(batch, steps)
+    outs = []
+    for label in (1.0, 0.0):
+        wide.reset()
+        torch.manual_seed(5)
+        outs.append(wide.select_action(cond_pre({**obs, LABEL_KEY: torch.full((4,), label)})))
+    assert not torch.allclose(outs[0], outs[1])
+
+
+def test_the_step_is_saved_in_the_preprocessor_and_lerobot_loads_it_back(tmp_path):
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from deas_vla.conditioning import LABEL_KEY, check_condition, insert_step, read_condition, widened_policy
+    from deas_vla.conditioning_step import AdvantageConditionStep
+    from tests.fixtures.tiny_models import make_diffusion
+
+    base, pre, post = make_diffusion()
+    cond_pre = insert_step(copy.deepcopy(pre), "state")
+    wide = widened_policy(base, cond_pre, _train_batch(base))
+    wide.save_pretrained(tmp_path)
+    cond_pre.save_pretrained(tmp_path)
+    post.save_pretrained(tmp_path)
+    assert read_condition(tmp_path) == {"route": "state", "inference_label": "positive"}
+    loaded, _ = make_pre_post_processors(wide.config, pretrained_path=str(tmp_path))
+    assert any(isinstance(s, AdvantageConditionStep) for s in loaded.steps)
+    obs = {"observation.state": torch.randn(2, 3), "observation.environment_state": torch.randn(2, 5)}
+    # no label in the batch (inference): conditioned on positive, i.e. +1 after normalisation
+    got = loaded(dict(obs))["observation.state"]
+    want = cond_pre({**obs, LABEL_KEY: torch.ones(2)})["observation.state"]
+    assert got.shape == (2, 4) and torch.equal(got, want) and torch.all(got[:, -1] == 1.0)
+    assert torch.all(cond_pre({**obs, LABEL_KEY: torch.zeros(2)})["observation.state"][:, -1] == -1.0)
+    # asking for conditioning must fit how the policy was trained
+    assert check_condition(tmp_path, "positive")["route"] == "state"
+    with pytest.raises(DeasError, match="trained with advantage conditioning"):
+        check_condition(tmp_path, None)
+    plain = tmp_path / "plain"
+    base.save_pretrained(plain)
+    pre.save_pretrained(plain)
+    assert check_condition(plain, None) is None
+    with pytest.raises(DeasError, match="trained without advantage conditioning"):
+        check_condition(plain, "positive")
+    with pytest.raises(DeasError, match="--condition must be one of"):
+        check_condition(tmp_path, "good")
+
+
+def test_the_task_text_label_reaches_smolvla_tokens(tmp_path, monkeypatch):
+    from deas_vla.conditioning import LABEL_KEY, find_route, insert_step
+    from tests.fixtures import tiny_models
+
+    monkeypatch.setattr(tiny_models, "WORDS", [*tiny_models.WORDS, "Advantage:", "positive", "negative"])
+    vlm = tiny_models.write_tiny_smolvlm(tmp_path / "vlm")
+    policy, pre, _ = tiny_models.make_smolvla(vlm)
+    assert find_route(pre, policy.config, "tiny smolvla") == "task"
+    cond_pre = insert_step(copy.deepcopy(pre), "task")
+    obs = tiny_models.lerobot_obs(2, state_dim=4, image_size=32, task=True)
+    tokenizer = next(s for s in pre.steps if type(s).__name__ == "TokenizerProcessorStep").input_tokenizer
+    key = "observation.language.tokens"
+    plain = pre(copy.deepcopy(obs))[key]
+    pos = cond_pre({**copy.deepcopy(obs), LABEL_KEY: torch.tensor([1.0, 0.0])})[key]
+    inferred = cond_pre(copy.deepcopy(obs))[key]  # no label: the inference label, positive
+    words = [tokenizer.convert_ids_to_tokens(row.tolist()) for row in pos]
+    assert "Advantage:" in words[0] and "positive" in words[0] and "negative" not in words[0]
+    assert "negative" in words[1] and "positive" not in words[1]
+    assert not torch.equal(pos[0], plain[0])
+    assert torch.equal(inferred[0], pos[0])
+    # the tokens the model reads change its output
+    policy.eval()
+    base_tokens = cond_pre({**copy.deepcopy(obs), LABEL_KEY: torch.tensor([1.0, 1.0])})
+    neg_tokens = cond_pre({**copy.deepcopy(obs), LABEL_KEY: torch.tensor([0.0, 0.0])})
+    noise = torch.randn(2, policy.config.chunk_size, policy.config.max_action_dim)
+    a = policy.predict_action_chunk(base_tokens, noise=noise)
+    b = policy.predict_action_chunk(neg_tokens, noise=noise)
+    assert not torch.allclose(a, b)
+
+
+def test_labels_follow_the_quantile_asked_for():
+    from deas_vla.conditioning import advantage_labels
+
+    adv = np.random.default_rng(0).normal(size=1001)
+    for p in (0.1, 0.3, 0.5, 0.9):
+        labels = advantage_labels(adv, p)
+        assert labels.sum() == np.ceil(p * adv.size)
+        assert labels[adv >= np.quantile(adv, 1 - p) + 1e-9].all()
+        assert adv[labels == 1].min() > adv[labels == 0].max()
+
+
+@pytest.mark.parametrize("fraction", [0.0, 1.0, -0.2, 1.5, float("nan")])
+def test_a_threshold_outside_zero_one_is_refused(fraction):
+    from deas_vla.conditioning import advantage_labels
+
+    with pytest.raises(DeasError, match=r"must be in \(0, 1\)"):
+        advantage_labels(np.arange(10.0), fraction)
+
+
+def test_a_policy_with_neither_task_text_nor_state_is_refused():
+    from deas_vla.conditioning import find_route
+    from tests.fixtures.tiny_models import make_diffusion
+
+    policy, pre, _ = make_diffusion()
+    cfg = copy.deepcopy(policy.config)
+    del cfg.input_features["observation.state"]
+    with pytest.raises(DeasError, match="neither a task text"):
+        find_route(pre, cfg, "ckpt/")
