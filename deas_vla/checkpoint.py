@@ -20,6 +20,7 @@ import fcntl
 import json
 import math
 import os
+import re
 import shutil
 import tempfile
 import warnings
@@ -28,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from deas_vla.errors import DeasError
@@ -53,6 +55,19 @@ def _umask() -> int:
 def _honour_umask(path: str | os.PathLike, directory: bool = False) -> None:
     """``mkstemp`` / ``mkdtemp`` create 0600 / 0700 whatever the umask: give the usual modes back."""
     os.chmod(path, (0o777 if directory else 0o666) & ~_umask())
+
+
+@contextlib.contextmanager
+def os_errors(path: str | os.PathLike) -> Iterator[None]:
+    """Re-raise safetensors' failed writes (disk full, ``ulimit -f``: a ``SafetensorError`` ending in
+    ``(os error 28)``) as the ``OSError`` they are, so callers catch one kind of write error."""
+    try:
+        yield
+    except SafetensorError as exc:
+        code = re.search(r"os error (\d+)", str(exc))
+        if code is None:
+            raise
+        raise OSError(int(code.group(1)), os.strerror(int(code.group(1))), str(path)) from exc
 
 
 def atomic_write_bytes(data: bytes, path: str | os.PathLike) -> None:
@@ -100,7 +115,8 @@ def atomic_save_safetensors(
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
     try:
-        save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
+        with os_errors(path):
+            save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp, metadata=metadata)
         _honour_umask(tmp)  # after the write: safetensors replaces the file it is given
         os.replace(tmp, path)
     except BaseException:
@@ -155,9 +171,11 @@ def save_checkpoint(
     try:
         _honour_umask(tmp, directory=True)
         for stem, tdict in tensors.items():
-            save_file(
-                {k: v.detach().contiguous().cpu() for k, v in tdict.items()}, str(tmp / f"{stem}.safetensors")
-            )
+            with os_errors(tmp / f"{stem}.safetensors"):
+                save_file(
+                    {k: v.detach().contiguous().cpu() for k, v in tdict.items()}, str(tmp / f"{stem}.safetensors")
+                )
+            _honour_umask(tmp / f"{stem}.safetensors")  # after the write: safetensors creates it 0600
         (tmp / "state.json").write_text(json_dumps(state, indent=2, sort_keys=True))
         for f in tmp.iterdir():
             with open(f, "rb") as fh:
@@ -277,7 +295,8 @@ def check_resume(
     ``now`` is the run's config as a dict, compared with ``out/config_file`` except for the
     ``resumable`` fields; ``path_fields`` (a path or a list of paths) are compared resolved, so
     ``./data`` and ``data/`` are the same dataset. A setting the saved file lacks (it was written
-    before that setting existed) compares as its value in ``defaults``.
+    before that setting existed) compares as its value in ``defaults``. With no checkpoint under
+    ``out/checkpoints`` a ``--resume`` starts afresh and its settings are not compared.
     """
     saved_path = out / config_file
     if not resume:
@@ -288,6 +307,8 @@ def check_resume(
         return
     if not saved_path.is_file():
         raise DeasError(f"{out}: nothing to resume (no {config_file}); drop --resume to start a new run")
+    if not checkpoints_newest_first(out / "checkpoints"):
+        return  # no checkpoint was written under the saved settings: this run starts afresh
     try:
         saved = json.loads(saved_path.read_text())
         if not isinstance(saved, dict):
@@ -392,9 +413,10 @@ class RunFolder:
 
     1. ``out`` is created and proven writable (``--output`` under a file or read-only: one error);
     2. the main process takes :class:`OutputLock` (a second run on ``out`` is refused);
-    3. :func:`check_resume`: a fresh run over checkpoints, a ``--resume`` with nothing to resume
-       or with settings other than ``out/config_file``'s (except ``resumable``; ``path_fields``
-       compared resolved; keys the saved file lacks take ``defaults``) is refused;
+    3. :func:`check_resume`: a fresh run over checkpoints, a ``--resume`` with nothing to resume,
+       or one whose settings differ from ``out/config_file``'s while checkpoints exist (except
+       ``resumable``; ``path_fields`` compared resolved; keys the saved file lacks take
+       ``defaults``) is refused;
     4. what a killed write left (``.tmp-step-*``, ``.*.tmp``) is removed and logged.
 
     Leaving releases the lock and removes ``.lock``, on success and on every error; a failed run
@@ -499,7 +521,8 @@ class RunFolder:
         """Turn an OSError while writing the run's final files into one DeasError naming ``what``
         and the checkpoint that is intact."""
         try:
-            yield
+            with os_errors(self.out):
+                yield
         except OSError as exc:
             kept = f"the checkpoint {self.last} is intact" if self.last else "no checkpoint was written"
             raise DeasError(

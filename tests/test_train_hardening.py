@@ -323,3 +323,64 @@ def test_critic_hub_api_offline_local_folder_and_model_card(critic_dir, monkeypa
     assert "library_name: deas-vla" in card and "horizon H = 4" in card
     with pytest.raises(DeasError, match=r"deas/no-such-critic: no such critic folder"):
         Critic.from_pretrained("deas/no-such-critic")
+
+
+# ---- the resume scaffold (deas_vla.checkpoint.RunFolder) ---------------------------------------------
+def test_run_folder_locks_resumes_saves_and_cleans_up(tmp_path) -> None:
+    out = tmp_path / "run"
+    settings = {"lr": 0.1, "steps": 10}
+
+    def folder(resume: bool, **kw) -> checkpoint.RunFolder:
+        return checkpoint.RunFolder(out, "finetune", "cfg.json", {**settings, **kw}, resume, {"steps"})
+
+    with folder(False) as run:
+        assert run.resume_from(lambda c: checkpoint.load_checkpoint(c)) == 0
+        with pytest.raises(DeasError, match=rf"another finetune run \(pid {os.getpid()}\)"):
+            folder(False).__enter__()
+        run.write_config()
+        run.save(5, {"model": {"w": torch.ones(2)}}, {"step": 5})
+        assert (out / ".lock").read_text() == str(os.getpid())
+    assert not (out / ".lock").exists()
+    with folder(True, steps=20) as run:  # steps may change on --resume
+        seen = []
+        assert run.resume_from(lambda c: seen.append(c) or checkpoint.load_checkpoint(c)) == 5
+        assert seen == [out / "checkpoints" / "step-00000005"] and run.last == seen[0]
+    with pytest.raises(DeasError, match=r"changed settings \['lr'\]"):
+        folder(True, lr=0.2).__enter__()
+    assert not (out / ".lock").exists()  # a refusal on entering releases the lock too
+    with pytest.raises(DeasError, match=r"already holds checkpoints"):
+        folder(False).__enter__()
+    # a failed fresh run removes the folder it made, a failure in a folder it found keeps it
+    fresh = tmp_path / "fresh"
+    with pytest.raises(RuntimeError), checkpoint.RunFolder(fresh, "x", "c.json", {}, False, set()):
+        raise RuntimeError("data unreadable")
+    assert not fresh.exists()
+    with pytest.raises(RuntimeError), folder(True):
+        raise RuntimeError("data unreadable")
+    assert sorted(p.name for p in out.iterdir()) == ["cfg.json", "checkpoints"]
+
+
+def test_run_folder_write_failures_name_the_intact_checkpoint(tmp_path, monkeypatch) -> None:
+    with checkpoint.RunFolder(tmp_path / "run", "x", "c.json", {}, False, set()) as run:
+        run.save(1, {"model": {"w": torch.ones(1)}}, {"step": 1})
+        _fail_writes(monkeypatch, lambda p: True)
+        with pytest.raises(DeasError, match=r"checkpoint of step 2 \(No space left.*step-00000001 is intact"):
+            run.save(2, {"model": {"w": torch.ones(1)}}, {"step": 2})
+        with pytest.raises(DeasError, match=r"cannot write the final policy \(No space left.*step-00000001 is intact"):
+            with run.writing("the final policy"):
+                checkpoint.atomic_save_safetensors({"w": torch.ones(1)}, tmp_path / "run" / "model.safetensors")
+
+
+def test_settings_newer_than_the_saved_file_take_their_defaults_on_resume(tmp_path, capsys) -> None:
+    out = tmp_path / "run"
+    train_critic(_cfg(out, steps=20), _data())
+    saved = json.loads((out / "train_config.json").read_text())
+    for key in ("bootstrap", "policy_chunks"):  # a run folder from before --bootstrap existed
+        del saved[key]
+    (out / "train_config.json").write_text(json.dumps(saved))
+    train_critic(_cfg(out, steps=40, resume=True), _data())
+    assert "resumed from" in capsys.readouterr().out
+    # a folder whose run wrote no checkpoint starts afresh under the new settings
+    shutil.rmtree(out / "checkpoints")
+    train_critic(_cfg(out, steps=20, resume=True, q_hidden=(8,)), _data())
+    assert Critic.from_pretrained(out).config.q_hidden == (8,)
