@@ -113,20 +113,35 @@ def advantage_filtered_weights(
     return advantage_positive(advantage, positive_fraction, what).astype(np.float64)
 
 
+def _unit_scale(w: np.ndarray) -> float:
+    """The largest |w| (1 for an empty or all-zero ``w``): dividing by it keeps sums of huge weights finite."""
+    top = float(np.abs(w).max()) if w.size else 0.0
+    return top if top > 0 and math.isfinite(top) else 1.0
+
+
 def effective_sample_size(weights: np.ndarray) -> float:
-    """Kish's effective sample size of sampling by ``weights``: ESS = (sum w)^2 / sum w^2."""
+    """Kish's effective sample size of sampling by ``weights``: ESS = (sum w)^2 / sum w^2.
+
+    Computed on ``w / max(w)`` (ESS does not depend on the scale), so weights near the float64
+    limit give their ESS, not ``nan``.
+    """
     w = np.asarray(weights, dtype=np.float64)
+    w = w / _unit_scale(w)
     s2 = float((w * w).sum())
     return float(w.sum() ** 2 / s2) if s2 > 0 else 0.0
 
 
 def weight_stats(weights: np.ndarray) -> dict[str, float]:
-    """Mean, std, min, max, fraction of zeros and ESS (absolute and as a fraction of the frames)."""
+    """Mean, std, min, max, fraction of zeros and ESS (absolute and as a fraction of the frames).
+
+    Mean and std are computed on ``w / max(w)`` and scaled back, so they stay finite for finite weights.
+    """
     w = np.asarray(weights, dtype=np.float64)
+    scale = _unit_scale(w)
     ess = effective_sample_size(w)
     return {
-        "mean": float(w.mean()),
-        "std": float(w.std()),
+        "mean": float((w / scale).mean() * scale),
+        "std": float((w / scale).std() * scale),
         "min": float(w.min()),
         "max": float(w.max()),
         "zero_fraction": float((w == 0).mean()),

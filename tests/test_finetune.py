@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import json
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +16,8 @@ import torch
 from deas_vla import DeasError
 
 pytest.importorskip("lerobot")
+
+REPO = Path(__file__).resolve().parents[1]
 
 FEATURES = {
     "observation.state": {"dtype": "float32", "shape": (3,), "names": None},
@@ -56,8 +62,11 @@ def write_dataset(root: Path, lengths: list[int], succeed: list[bool], seed: int
     return root
 
 
-def write_scores(dataset: Path, out: Path, adv: np.ndarray, *, success=True, critic_hash="fake") -> Path:
-    """A scores file as `deas-vla score` writes it, with a chosen advantage vector (``q = adv, v = 0``)."""
+def write_scores(
+    dataset: Path, out: Path, adv: np.ndarray, *, success=True, critic_hash="fake", columns_set=None
+) -> Path:
+    """A scores file as `deas-vla score` writes it, with a chosen advantage vector (``q = adv, v = 0``)
+    and, in ``columns_set``, columns replaced by chosen values."""
     from deas_vla.data.load import load_rollouts
     from deas_vla.score import SCORES_VERSION, _write_parquet, dataset_fingerprint, score_table
 
@@ -71,6 +80,7 @@ def write_scores(dataset: Path, out: Path, adv: np.ndarray, *, success=True, cri
     elif success is False:
         columns["success"] = np.zeros(len(adv), dtype=bool)
         columns["weight_filtered"] = np.zeros(len(adv))
+    columns.update(columns_set or {})
     meta = {
         "version": SCORES_VERSION,
         "dataset": dataset_fingerprint(r, index),
@@ -296,13 +306,8 @@ def test_diffusion_from_scratch_then_awr_finetune_reloads_and_predicts(data):
     assert saved["mode"] == "awr" and saved["policy"] == str(base)
 
 
-def test_resume_is_bit_identical_on_cpu(data, monkeypatch):
-    from safetensors.torch import load_file
-
-    from deas_vla.finetune import loop as ft
-
-    tmp = data["tmp"]
-    kw = dict(
+def _resume_kw(data) -> dict:
+    return dict(
         dataset=[str(data["experts"]), str(data["rollouts"])],
         policy_config=str(data["diffusion"]),
         scores=[str(data["scores"])],
@@ -310,26 +315,91 @@ def test_resume_is_bit_identical_on_cpu(data, monkeypatch):
         steps=6,
         save_every=3,
     )
-    whole = ft.finetune(_cfg(data, **kw, output=str(tmp / "whole")))
+
+
+@pytest.fixture(scope="module")
+def whole(data) -> Path:
+    """The 6-step run that interrupted and resumed runs must end equal to."""
+    from deas_vla.finetune import finetune
+
+    return finetune(_cfg(data, **_resume_kw(data), output=str(data["tmp"] / "whole")))
+
+
+def _same_weights(a: Path, b: Path) -> bool:
+    from safetensors.torch import load_file
+
+    x, y = load_file(str(a / "model.safetensors")), load_file(str(b / "model.safetensors"))
+    return x.keys() == y.keys() and all(torch.equal(x[k], y[k]) for k in x)
+
+
+def _cut_after_step_3(data, out: Path, monkeypatch) -> None:
+    """The run of :func:`_resume_kw` interrupted right after its step-3 checkpoint."""
+    from deas_vla.finetune import loop as ft
+
     original = ft._save
 
-    def killed_after_step_3(core, optimizer, scheduler, step, root):
-        path = original(core, optimizer, scheduler, step, root)
+    def killed_after_step_3(run, core, optimizer, scheduler, step):
+        path = original(run, core, optimizer, scheduler, step)
         if step == 3:
             raise KeyboardInterrupt
         return path
 
     monkeypatch.setattr(ft, "_save", killed_after_step_3)
     with pytest.raises(KeyboardInterrupt):
-        ft.finetune(_cfg(data, **kw, output=str(tmp / "cut")))
+        ft.finetune(_cfg(data, **_resume_kw(data), output=str(out)))
     monkeypatch.setattr(ft, "_save", original)
-    assert not (tmp / "cut" / "model.safetensors").exists()
+
+
+def test_resume_is_bit_identical_on_cpu(data, whole, monkeypatch):
+    from deas_vla.finetune import finetune
+
+    cut = data["tmp"] / "cut"
+    _cut_after_step_3(data, cut, monkeypatch)
+    assert not (cut / "model.safetensors").exists()
     with pytest.raises(DeasError, match="pass --resume"):
-        ft.finetune(_cfg(data, **kw, output=str(tmp / "cut")))
-    resumed = ft.finetune(_cfg(data, **kw, output=str(tmp / "cut"), resume=True))
-    a, b = load_file(str(whole / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
-    assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a)
+        finetune(_cfg(data, **_resume_kw(data), output=str(cut)))
+    resumed = finetune(_cfg(data, **_resume_kw(data), output=str(cut), resume=True))
+    assert _same_weights(whole, resumed)
+
+
+def test_a_checkpoint_write_past_ulimit_f_keeps_the_previous_one_and_resume_ends_bit_identical(
+    data, whole, monkeypatch
+):
+    """A real ``ulimit -f`` below the size of model.safetensors: the resumed run's step-6 checkpoint
+    cannot be written (EFBIG); one error line names it and the intact step-3 checkpoint, nothing
+    half-written is left, and a later --resume ends with the weights of a run never stopped."""
+    from deas_vla.finetune import finetune
+
+    out = data["tmp"] / "ulimit"
+    _cut_after_step_3(data, out, monkeypatch)
+    step3 = out / "checkpoints" / "step-00000003"
+    before = {f.name: f.read_bytes() for f in step3.iterdir()}
+    limit_kb = (step3 / "model.safetensors").stat().st_size // 2048
+    kw = _resume_kw(data)
+    args = ["finetune", "--policy-config", kw["policy_config"], "--scores", kw["scores"][0]]
+    args += [x for d in kw["dataset"] for x in ("--dataset", d)]
+    args += ["--mode", "awr", "--steps", "6", "--save-every", "3", "--batch-size", "8", "--log-every", "1"]
+    args += ["--device", "cpu", "--no-progress", "--resume", "--output", str(out)]
+    proc = subprocess.run(
+        ["bash", "-c", f'ulimit -f {limit_kb} && exec "$0" -m deas_vla.cli "$@"', sys.executable, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 2, proc.stderr[-3000:]
+    last = proc.stderr.strip().splitlines()[-1]
+    assert last.startswith("error: ") and "cannot write the checkpoint of step 6 (File too large)" in last, (
+        last
+    )
+    assert f"the previous checkpoint {step3} is intact" in last and "SafetensorError" not in proc.stderr
+    assert {f.name: f.read_bytes() for f in step3.iterdir()} == before
+    assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-00000003"]
+    assert not (out / ".lock").exists() and not (out / "model.safetensors").exists()
+    leftover = out / ".final.killed.tmp"  # what a run killed while writing its final files leaves
+    leftover.mkdir()
+    resumed = finetune(_cfg(data, **kw, output=str(out), resume=True))
+    assert _same_weights(whole, resumed) and not leftover.exists()
 
 
 # ---- bad input ----------------------------------------------------------------------------------
@@ -522,3 +592,182 @@ def test_camera_cache_flag_is_checked_and_a_run_saved_without_it_resumes(data):
     )
     steps = [json.loads(line)["step"] for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert max(steps) == 3
+
+
+# ---- hardening: huge weights, outputs over inputs, two runs, damaged files ------------------------------
+def test_weight_statistics_and_sampling_stay_finite_and_exact_for_huge_weights():
+    from deas_vla.finetune.data import step_batch
+    from deas_vla.finetune.frame_weights import scale_to_unit
+    from deas_vla.weights import effective_sample_size, weight_stats
+
+    huge = np.full(1000, 1e306)
+    with np.errstate(over="ignore"):
+        assert not np.isfinite(np.cumsum(huge)[-1])  # what sampling by the raw weights would sum to
+    stats = weight_stats(huge)
+    assert stats["mean"] == pytest.approx(1e306) and stats["std"] == 0.0
+    assert stats["ess"] == pytest.approx(1000) and effective_sample_size(huge) == pytest.approx(1000)
+    assert np.isfinite(np.cumsum(scale_to_unit(huge))[-1])
+    # scaling by a power of two is exact: the same rows are drawn as from the unscaled weights
+    w = np.random.default_rng(0).exponential(size=500) * (np.arange(500) % 3 > 0)
+    raw, scaled = torch.from_numpy(np.cumsum(w)), torch.from_numpy(np.cumsum(scale_to_unit(w * 1e300)))
+    for step in range(20):
+        assert torch.equal(step_batch(raw, 64, 3, step), step_batch(scaled, 64, 3, step))
+
+
+@pytest.mark.parametrize("case", ["weight_awr_1e308", "expert_weight_1e307"])
+def test_huge_weights_sample_by_the_weights_and_report_finite_statistics(data, case, monkeypatch):
+    """``weight_awr`` of 1e308 (the cumulative sum overflowed: every draw was the last row, a frame
+    the episode-tail mask had set to 0) and ``--expert-weight 1e306``."""
+    from deas_vla.finetune import FrameSource, finetune
+
+    tmp = data["tmp"]
+    n_experts, n = 10 + 12 + 11, len(data["adv"])
+    if case == "weight_awr_1e308":
+        scores = write_scores(
+            data["rollouts"], tmp / "scores_huge", data["adv"], columns_set={"weight_awr": np.full(n, 1e308)}
+        )
+        kw = dict(dataset=[str(data["rollouts"])], scores=[str(scores)])
+    else:
+        kw = dict(dataset=[str(data["experts"]), str(data["rollouts"])], scores=[str(data["scores"])])
+        kw["expert_weight"] = 1e307  # 24 drawable expert frames: the sum overflows
+    loaded = []
+    original = FrameSource.__getitem__
+    monkeypatch.setattr(
+        FrameSource, "__getitem__", lambda self, row: loaded.append(int(row)) or original(self, row)
+    )
+    out = finetune(
+        _cfg(
+            data,
+            policy_config=str(data["diffusion"]),
+            mode="awr",
+            batch_size=16,
+            output=str(tmp / case),
+            **kw,
+        )
+    )
+    stats = json.loads((out / "weights.json").read_text())["stats"]
+    assert all(v is not None and np.isfinite(v) for v in stats.values()), stats
+    logged = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["batch/weight_mean"]) and np.isfinite(r["weights/mean"]) for r in logged)
+    assert stats["ess"] > 0.5 * stats["drawn_frames"] if case == "weight_awr_1e308" else stats["ess"] > 20
+    drawn = np.array(loaded)
+    assert len(np.unique(drawn)) > 8  # not one row over and over
+    if case == "weight_awr_1e308":
+        from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+        eps = LeRobotDataset("local/rollouts", root=data["rollouts"]).meta.episodes
+        tails = {e - 1 - k for e in eps["dataset_to_index"] for k in range(3)}  # drop_n_last_frames=3
+        assert not tails & set(drawn.tolist())
+    else:
+        assert drawn.max() < n_experts  # experts weigh 1e307 against rollouts' AWR weights near 1
+
+
+@pytest.fixture(scope="module")
+def base(data) -> Path:
+    """A tiny Diffusion checkpoint written by finetune under umask 022."""
+    from deas_vla.finetune import finetune
+
+    old = os.umask(0o022)
+    try:
+        return finetune(
+            _cfg(data, policy_config=str(data["diffusion"]), steps=1, output=str(data["tmp"] / "base1"))
+        )
+    finally:
+        os.umask(old)
+
+
+def test_written_files_honour_the_umask(base):
+    """safetensors creates its files 0600; the policy and its checkpoints are readable as the umask says."""
+    files = [base / "model.safetensors", *base.glob("policy_*.safetensors"), *base.glob("checkpoints/*/*")]
+    assert len(files) >= 5
+    assert {oct(f.stat().st_mode & 0o777) for f in files} == {"0o644"}
+
+
+def _error_line(capsys, argv: list[str]) -> str:
+    from deas_vla.cli import main
+
+    capsys.readouterr()
+    assert main(argv) == 2, argv
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err and err[-1].startswith("error: "), err
+    return err[-1]
+
+
+def test_output_over_an_input_is_refused_and_nothing_is_overwritten(data, base, capsys):
+    weights = (base / "model.safetensors").read_bytes()
+    config = data["diffusion"].read_bytes()
+    run = ["finetune", "--dataset", str(data["rollouts"]), "--no-progress", "--steps", "1"]
+    line = _error_line(capsys, [*run, "--policy", str(base), "--output", str(base)])
+    assert f"--output {base}: is the --policy folder" in line
+    line = _error_line(capsys, [*run, "--policy", str(base), "--output", str(base) + "/"])
+    assert "is the --policy folder" in line
+    line = _error_line(
+        capsys, [*run, "--policy-config", str(data["diffusion"]), "--output", str(data["diffusion"].parent)]
+    )
+    assert "is the --policy-config folder" in line
+    inside = data["rollouts"] / "finetuned"
+    line = _error_line(capsys, [*run, "--policy", str(base), "--output", str(inside)])
+    assert f"is inside --dataset {data['rollouts']}" in line and not inside.exists()
+    assert (base / "model.safetensors").read_bytes() == weights and data["diffusion"].read_bytes() == config
+    assert sorted(p.name for p in (base / "checkpoints").iterdir()) == ["step-00000001"]
+
+
+def test_a_second_run_on_one_output_is_refused_while_the_first_holds_it(data, tmp_path):
+    """A real process holds ``<output>/.lock`` (as a running finetune does); the lock dies with it."""
+    from deas_vla.finetune import finetune
+
+    out = tmp_path / "busy"
+    out.mkdir()
+    code = (
+        "import sys, time; from pathlib import Path; from deas_vla.checkpoint import OutputLock; "
+        "lock = OutputLock(Path(sys.argv[1]), 'finetune'); print('locked', flush=True); time.sleep(300)"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", code, str(out)], cwd=REPO, stdout=subprocess.PIPE, text=True
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(DeasError, match=rf"another finetune run \(pid {holder.pid}\) is writing"):
+            finetune(_cfg(data, policy_config=str(data["act"]), steps=1, output=str(out)))
+        assert not (out / "finetune_config.json").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    finetune(_cfg(data, policy_config=str(data["act"]), steps=1, output=str(out)))
+    assert (out / "model.safetensors").is_file() and not (out / ".lock").exists()
+
+
+@pytest.mark.parametrize("name", ["model.safetensors", "normalizer"])
+def test_a_cut_short_safetensors_file_of_the_policy_is_one_error_naming_it(
+    data, base, name, tmp_path, capsys
+):
+    damaged = tmp_path / "damaged"
+    shutil.copytree(base, damaged, ignore=shutil.ignore_patterns("checkpoints"))
+    file = (
+        damaged / name
+        if name == "model.safetensors"
+        else next(damaged.glob("policy_pre*normalizer*.safetensors"))
+    )
+    file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
+    argv = ["finetune", "--dataset", str(data["rollouts"]), "--policy", str(damaged), "--no-progress"]
+    line = _error_line(capsys, [*argv, "--output", str(tmp_path / "out")])
+    assert f"{file}: unreadable safetensors file" in line and "cut short" in line
+
+
+def test_a_dataset_lerobot_cannot_read_is_one_error_naming_the_file(data, tmp_path, capsys):
+    damaged = tmp_path / "damaged_dataset"
+    shutil.copytree(data["rollouts"], damaged)
+    file = next((damaged / "data").rglob("*.parquet"))
+    file.write_bytes(file.read_bytes()[: file.stat().st_size // 2])
+    argv = ["finetune", "--dataset", str(damaged), "--policy-config", str(data["diffusion"]), "--no-progress"]
+    line = _error_line(capsys, [*argv, "--output", str(tmp_path / "out")])
+    assert f"--dataset {damaged}: LeRobot cannot open it ({file} is damaged" in line
+
+
+def test_device_flag_is_checked(data, capsys):
+    argv = ["finetune", "--dataset", str(data["rollouts"]), "--policy-config", str(data["diffusion"])]
+    argv += ["--no-progress", "--output", str(data["tmp"] / "device")]
+    assert "--device must be one of ['cpu', 'cuda']" in _error_line(capsys, [*argv, "--device", "mps"])
+    if not torch.cuda.is_available():  # accelerate used to fall back to the CPU without a word
+        assert "--device cuda: torch sees no CUDA GPU" in _error_line(capsys, [*argv, "--device", "cuda"])
+    assert not (data["tmp"] / "device").exists()

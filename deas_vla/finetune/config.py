@@ -122,5 +122,3 @@ class FinetuneConfig:
                     "--device cuda: torch sees no CUDA GPU here (torch.cuda.is_available() is False); "
                     "use --device cpu"
                 )
-
-

@@ -34,7 +34,7 @@ def open_metas(cfg: FinetuneConfig) -> list[Any]:
         try:
             out.append(lerobot_dataset.LeRobotDatasetMetadata(f"local/{root.name}", root=root))
         except _unreadable() as exc:
-            raise DeasError(f"--dataset {d}: LeRobot cannot open it ({_reason(exc)})") from exc
+            raise DeasError(f"--dataset {d}: LeRobot cannot open it ({_reason(exc, root)})") from exc
     return out
 
 
@@ -51,7 +51,7 @@ def open_datasets(cfg: FinetuneConfig, metas: list[Any], policy_cfg: Any) -> lis
                 lerobot_dataset.LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta)
             )
         except _unreadable() as exc:
-            raise DeasError(f"--dataset {d}: LeRobot cannot open it ({_reason(exc)})") from exc
+            raise DeasError(f"--dataset {d}: LeRobot cannot open it ({_reason(exc, root)})") from exc
     return out
 
 
@@ -64,12 +64,20 @@ def _unreadable() -> tuple[type[BaseException], ...]:
     return (OSError, ValueError, KeyError, DatasetGenerationError, pyarrow.ArrowException)
 
 
-def _reason(exc: BaseException) -> str:
-    """``exc`` and what caused it (``DatasetGenerationError`` hides the damaged file in its cause)."""
+def _reason(exc: BaseException, root: Path) -> str:
+    """``exc``, what caused it, and the first parquet file of ``root`` that pyarrow cannot open
+    (``DatasetGenerationError`` names neither the cause nor the file)."""
+    import pyarrow.parquet as pq
+
     text = f"{type(exc).__name__}: {exc}"
     cause = exc.__cause__ or exc.__context__
     if cause is not None and str(cause) not in text:
         text += f"; {type(cause).__name__}: {cause}"
+    for file in sorted(root.rglob("*.parquet")):
+        try:
+            pq.read_metadata(file)
+        except Exception:  # pyarrow's ArrowInvalid / OSError for a cut-short or foreign file
+            return f"{file} is damaged: {text}"
     return text
 
 
@@ -122,7 +130,10 @@ class FrameSource(torch.utils.data.Dataset):
         if self.cache:
             if not cams:
                 self._cache[row] = item
-            elif self.camera_bytes + sum(item[key].numel() for key in cams if key in item) <= self.camera_budget:
+            elif (
+                self.camera_bytes + sum(item[key].numel() for key in cams if key in item)
+                <= self.camera_budget
+            ):
                 # (checked at one byte per value first, so a full cache costs no packing per read)
                 packed = {key: _pack_image(v) if key in cams else v for key, v in item.items()}
                 size = sum(_nbytes(packed[key]) for key in cams if key in packed)
@@ -208,8 +219,6 @@ def collate_rows(datasets: list[Any]) -> Any:
         return torch.tensor([r for r, _ in items], dtype=torch.long), base([it for _, it in items])
 
     return collate
-
-
 
 
 def frame_loader(

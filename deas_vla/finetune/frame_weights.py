@@ -215,5 +215,3 @@ def _aligned(w: np.ndarray, s: Any, ds_index: np.ndarray, name: str) -> np.ndarr
             f"(index {ds_index.min()}..{ds_index.max()})"
         )
     return w[order][pos]
-
-

@@ -15,16 +15,14 @@ import numpy as np
 import torch
 
 from deas_vla.checkpoint import (
+    RunFolder,
+    _honour_umask,
     atomic_write_json,
-    check_resume,
     load_checkpoint,
-    load_latest,
     optimizer_from_tensors,
     optimizer_to_tensors,
-    save_checkpoint,
-    sweep_temporaries,
 )
-from deas_vla.config import save_config, to_dict
+from deas_vla.config import to_dict
 from deas_vla.errors import DeasError
 from deas_vla.finetune.config import CONFIG_FILE, PATH_FIELDS, RESUMABLE_CHANGES, WEIGHTS_FILE, FinetuneConfig
 from deas_vla.finetune.data import (
@@ -38,7 +36,7 @@ from deas_vla.finetune.data import (
 from deas_vla.finetune.frame_weights import FrameWeights, frame_weights
 from deas_vla.finetune.policy import build_optimizer, build_policy, supports_loss_weights
 from deas_vla.scalars import ScalarLog
-from deas_vla.weights import effective_sample_size
+from deas_vla.weights import weight_stats
 
 
 def weighted_loss(per_sample: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
@@ -90,17 +88,18 @@ class _Window:
         self.t0, self.frames, self.loss, self.weight_mean, self.ess = time.perf_counter(), 0, [], [], []
 
     def add(self, loss: float, batch_weights: np.ndarray) -> None:
+        stats = weight_stats(batch_weights)  # finite for weights near the float64 limit
         self.frames += len(batch_weights)
         self.loss.append(loss)
-        self.weight_mean.append(float(batch_weights.mean()))
-        self.ess.append(effective_sample_size(batch_weights) / len(batch_weights))
+        self.weight_mean.append(stats["mean"])
+        self.ess.append(stats["ess_fraction"])
 
     def scalars(self, lr: float, grad_norm: float, processes: int, stats: dict[str, Any]) -> dict[str, float]:
         return {
             "loss": float(np.mean(self.loss)),
             "lr": lr,
             "grad_norm": grad_norm,
-            "batch/weight_mean": float(np.mean(self.weight_mean)),
+            "batch/weight_mean": weight_stats(np.array(self.weight_mean))["mean"],
             "batch/ess_fraction": float(np.mean(self.ess)),
             "frames_per_s": self.frames * processes / (time.perf_counter() - self.t0),
             **{f"weights/{k}": v for k, v in stats.items()},
@@ -150,16 +149,32 @@ def finetune(cfg: FinetuneConfig) -> Path:
     (0, 1], ``weighting="loss"`` for a policy whose ``forward`` has no ``reduction``.
     """
     from accelerate import Accelerator
-    from tqdm.auto import tqdm
 
     cfg.validate()
     out = Path(cfg.output)
     check_output(cfg, out)
     accelerator = Accelerator(cpu=cfg.device == "cpu")
-    device = accelerator.device
-    log = accelerator.print
-    check_resume(out, CONFIG_FILE, cfg.resume, to_dict(cfg), RESUMABLE_CHANGES, PATH_FIELDS)
+    with RunFolder(
+        out,
+        "finetune",
+        CONFIG_FILE,
+        to_dict(cfg),
+        cfg.resume,
+        RESUMABLE_CHANGES,
+        PATH_FIELDS,
+        defaults=to_dict(FinetuneConfig()),
+        main_process=accelerator.is_main_process,
+        log=accelerator.print,
+    ) as run:
+        _finetune(cfg, run, accelerator)
+    return out
 
+
+def _finetune(cfg: FinetuneConfig, run: RunFolder, accelerator: Any) -> None:
+    """:func:`finetune` inside its locked output folder ``run``."""
+    from tqdm.auto import tqdm
+
+    device, log, out = accelerator.device, accelerator.print, run.out
     # the policy needs only the datasets' metadata; the datasets are then opened with its delta_timestamps
     metas = open_metas(cfg)
     policy, pre, post = build_policy(cfg, metas, device)
@@ -174,21 +189,10 @@ def finetune(cfg: FinetuneConfig) -> Path:
     log(_describe(cfg, fw, len(datasets)))
     optimizer, scheduler, grad_clip = build_optimizer(policy, cfg)
 
-    ckpt_root = out / "checkpoints"
-    step = 0
     torch.manual_seed(cfg.seed + 1)  # the policy's own noise (diffusion timesteps, VAE latents, dropout)
+    step = run.resume_from(lambda ckpt: _restore(ckpt, policy, optimizer, scheduler))
+    run.write_config()
     if accelerator.is_main_process:
-        out.mkdir(parents=True, exist_ok=True)
-        for p in sweep_temporaries(out, ckpt_root):
-            log(f"deas-vla: removed {p}, left by an interrupted write")
-    if cfg.resume:
-        found = load_latest(ckpt_root, lambda c: _restore(c, policy, optimizer, scheduler), warn=log)
-        if found is not None:
-            last, _, state = found
-            step = int(state["step"])
-            log(f"deas-vla: resumed from {last} at step {step}")
-    if accelerator.is_main_process:
-        save_config(cfg, out / CONFIG_FILE)
         atomic_write_json({"stats": fw.stats, "datasets": fw.notes}, out / WEIGHTS_FILE)
 
     source = FrameSource(datasets, cfg.cache_frames, cfg.camera_cache_mb)
@@ -217,8 +221,8 @@ def finetune(cfg: FinetuneConfig) -> Path:
         loss_value = float(loss)
         if not math.isfinite(loss_value):
             raise DeasError(
-                f"fine-tuning diverged: the loss is {loss_value} at step {step} (--lr {optimizer.param_groups[0]['lr']}); "
-                "no policy was saved; lower --lr"
+                f"fine-tuning diverged: the loss is {loss_value} at step {step} "
+                f"(--lr {optimizer.param_groups[0]['lr']}); no policy was saved; lower --lr"
             )
         window.add(loss_value, fw.weights[rows.numpy()])
         if step % cfg.log_every == 0 or step == cfg.steps:
@@ -230,20 +234,14 @@ def finetune(cfg: FinetuneConfig) -> Path:
             if accelerator.is_main_process:
                 scalars_log.log(step, scalars)
         if (step % cfg.save_every == 0 or step == cfg.steps) and accelerator.is_main_process:
-            _save(core, optimizer, scheduler, step, ckpt_root)
+            _save(run, core, optimizer, scheduler, step)
     bar.close()
     if accelerator.is_main_process:
         core.eval()
-        try:
+        with run.writing("the fine-tuned policy"):
             _save_final(core, pre, post, out)
-        except OSError as exc:
-            raise DeasError(
-                f"{out}: cannot write the fine-tuned policy ({exc.strerror or exc}); the checkpoints in "
-                f"{ckpt_root} are intact: free space and rerun with --resume"
-            ) from exc
         scalars_log.close()
     accelerator.wait_for_everyone()
-    return out
 
 
 # ---- checkpoints ------------------------------------------------------------------------------------
@@ -270,16 +268,18 @@ def _scheduler_state(scheduler: Any) -> dict[str, Any] | None:
 
 
 def _save_final(policy: Any, pre: Any, post: Any, out: Path) -> None:
-    """LeRobot's ``save_pretrained`` files, written into a temporary folder and renamed into ``out``."""
-    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".tmp-final-"))
+    """LeRobot's ``save_pretrained`` files, written into a temporary folder and renamed into ``out``
+    (the weights last: a folder with ``model.safetensors`` is complete), with the umask's modes."""
+    # named .*.tmp, so the next run sweeps what a killed write leaves
+    tmp = Path(tempfile.mkdtemp(dir=out, prefix=".final.", suffix=".tmp"))
     try:
         policy.save_pretrained(tmp)
         pre.save_pretrained(tmp)
         post.save_pretrained(tmp)
         files = sorted(p for p in tmp.iterdir() if p.is_file())
-        # the weights last: a folder with model.safetensors is complete
         files.sort(key=lambda p: p.name == "model.safetensors")
         for f in files:
+            _honour_umask(f)  # safetensors creates its files 0600
             with open(f, "rb") as fh:
                 os.fsync(fh.fileno())
             os.replace(f, out / f.name)
@@ -287,23 +287,18 @@ def _save_final(policy: Any, pre: Any, post: Any, out: Path) -> None:
         shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _save(core: Any, optimizer: Any, scheduler: Any, step: int, root: Path) -> Path:
+def _save(run: RunFolder, core: Any, optimizer: Any, scheduler: Any, step: int) -> Path:
+    """The checkpoint of ``step``: weights, optimiser, torch RNG, scheduler (what ``--resume`` restores)."""
     opt_tensors, opt_meta = optimizer_to_tensors(optimizer)
-    try:
-        return save_checkpoint(
-            root,
-            step,
-            {"model": core.state_dict(), "optimizer": opt_tensors, "rng": _rng_tensors()},
-            {"step": step, "optimizer": opt_meta, "scheduler": _scheduler_state(scheduler)},
-        )
-    except OSError as exc:
-        raise DeasError(
-            f"{root}: cannot write the checkpoint of step {step} ({exc.strerror or exc}); free space and "
-            "rerun with --resume"
-        ) from exc
+    return run.save(
+        step,
+        {"model": core.state_dict(), "optimizer": opt_tensors, "rng": _rng_tensors()},
+        {"step": step, "optimizer": opt_meta, "scheduler": _scheduler_state(scheduler)},
+    )
 
 
 def _restore(ckpt: Path, policy: Any, optimizer: Any, scheduler: Any) -> tuple[dict, dict]:
+    """Load ``ckpt`` into the policy, optimiser, scheduler and torch RNG (a DeasError if it does not fit)."""
     expected = {
         "model": {k: v.shape for k, v in policy.state_dict().items()},
         "optimizer": {},

@@ -66,7 +66,12 @@ def build_policy(cfg: FinetuneConfig, metas: list[Any], device: torch.device) ->
                 pretrained_path=str(path),
                 preprocessor_overrides={"device_processor": {"device": device.type}},
             )
-        except (OSError, RuntimeError, KeyError, ValueError) as exc:  # weights or stats not fitting the config
+        except (
+            OSError,
+            RuntimeError,
+            KeyError,
+            ValueError,
+        ) as exc:  # weights or stats not fitting the config
             raise DeasError(
                 f"--policy {path}: LeRobot cannot load this checkpoint ({type(exc).__name__}: {exc})"
             ) from exc
@@ -92,8 +97,6 @@ def supports_loss_weights(policy: Any) -> bool:
         return "reduction" in inspect.signature(policy.forward).parameters
     except (TypeError, ValueError):
         return False
-
-
 
 
 def build_optimizer(policy: Any, cfg: FinetuneConfig) -> tuple[torch.optim.Optimizer, Any, float]:
