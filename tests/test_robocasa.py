@@ -1,5 +1,5 @@
 """The RoboCasa recipe against a faithful RoboCasa double (``tests/fixtures/robocasa_double.py``,
-versions 0.2.0 and 1.0.1) and, for the robot's observation keys, a real robosuite PandaOmron."""
+versions 0.2.0, 1.0.0 and 1.0.1) and, for the robot's observation keys, a real robosuite PandaOmron."""
 
 from __future__ import annotations
 
@@ -25,7 +25,8 @@ from deas_vla.recipes.robocasa import views as rc_views  # noqa: E402
 from deas_vla.recipes.robosuite_env import STATE_KEY, as_policy_batch, run_episode  # noqa: E402
 from tests.fixtures import robocasa_double as dbl  # noqa: E402
 
-V02, V10 = dbl.VERSIONS
+V02, V100, V10 = dbl.VERSIONS
+RUN_VERSIONS = (V02, V10)  # 1.0.0 runs as 1.0.1 but for its horizons (test_each_versions_horizons)
 GRIPPER, MODE = rc_views.BINARY_DIMS["gripper_close"], rc_views.BINARY_DIMS["control_mode"]
 
 
@@ -36,7 +37,7 @@ def _fresh_cache():
     rc_policies._CACHE.clear()
 
 
-@pytest.fixture(params=dbl.VERSIONS)
+@pytest.fixture(params=RUN_VERSIONS)
 def robocasa(request, monkeypatch, tmp_path):
     return dbl.install(monkeypatch, tmp_path, request.param)
 
@@ -79,6 +80,12 @@ def test_names_splits_scene_protocol_and_plan() -> None:
     assert rc_protocol.horizon("PnPCounterToMicrowave", "0.2.0") == 600
     assert rc_protocol.horizon("PnPCounterToMicrowave", "1.0.1") == 1050
     assert rc_protocol.horizon("TurnOffStove", "0.2.0") == 500
+    assert rc_protocol.horizon("PnPCounterToMicrowave", "1.0.0") == 700  # tag v1.0's dataset_registry.py
+    # 1.0.1 (commit 29f7ce88) raised every 1.0.0 horizon 1.5x
+    assert all(t.horizon_v101 * 2 == t.horizon_v100 * 3 for t in rc_protocol.TASKS)
+    for unknown in ("1.1.0", "2.0", "unknown"):
+        with pytest.raises(DeasError, match=rf"robocasa {unknown}: the recipe knows .* pass --max-steps"):
+            rc_protocol.horizon("TurnOffStove", unknown)
     with pytest.raises(DeasError, match="several 0.2 counterparts"):
         rc_protocol.env_name("OpenCabinet", "0.2.0")
     with pytest.raises(DeasError, match="valid tasks: PnPCounterToCab, PickPlaceCounterToCabinet"):
@@ -115,6 +122,21 @@ def test_names_splits_scene_protocol_and_plan() -> None:
 
 
 # ---- the double, and the env on it -------------------------------------------------------------------
+@pytest.mark.parametrize(("version", "steps"), [(V100, 700), (V10, 1050)])
+def test_each_versions_horizons(monkeypatch, tmp_path, capsys, version, steps) -> None:
+    """The installed version picks the horizon table: 1.0.0 is not 1.0.1 (which raised them 1.5x)."""
+    from deas_vla.cli import main
+
+    dbl.install(monkeypatch, tmp_path, version)
+    env = _env()
+    assert env.version == version and env.time_limit == steps
+    assert _env(max_steps=20).time_limit == 20
+    assert main(["robocasa", "check", "--task", "PnPCounterToMicrowave"]) == 0
+    said = capsys.readouterr().out
+    assert f"robocasa {version}: task PnPCounterToMicrowave" in said
+    assert f"horizon {steps} (RoboCasa {version}'s table)" in said
+
+
 def test_double_is_strict_about_each_versions_arguments(monkeypatch, tmp_path) -> None:
     mod = dbl.install(monkeypatch, tmp_path, V02)
     create = mod.utils.env_utils.create_env
@@ -318,6 +340,12 @@ def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_pat
     (data / "meta" / "modality.json").write_text(json.dumps(modality))
     with pytest.raises(DeasError, match="--modality"):
         rc_policies.robocasa_adapter(loaded, str(tmp_path / "nowhere"))
+    if layout == "robocasa-1.0":  # no 'range': the switches' values come from the data's statistics
+        with pytest.raises(DeasError, match=r"'gripper_close' has no 'range' and no statistics of the data"):
+            rc_policies.robocasa_adapter(loaded, str(data))
+        low, high = -np.ones(12), np.ones(12)  # RoboCasa's converter writes meta/stats.json
+        stats = {"action": {"min": low.tolist(), "max": high.tolist(), "mean": [0.0] * 12}}
+        (data / "meta" / "stats.json").write_text(json.dumps(stats))
     # found through the checkpoint's train_config.json, or given
     (ckpt / "train_config.json").write_text(json.dumps({"dataset": {"root": str(data)}}))
     adapter = rc_policies.robocasa_adapter(loaded)
@@ -332,6 +360,8 @@ def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_pat
     assert obs[STATE_KEY].shape == (16,)  # the critic's state stays the recipe's
     cands = adapter.sample_chunks(as_policy_batch(obs), 3)[0]
     assert cands.shape == (3, 16, 12) and np.isin(cands[..., [GRIPPER, MODE]].numpy(), [-1, 1]).all()
+    assert adapter.view.thresholds == (((GRIPPER, 0.0), (MODE, 0.0)) if layout == "robocasa-1.0" else
+                                       ((GRIPPER, 0.5), (MODE, 0.5)))
     assert (cands[..., 7:11] == 0.5).all() and (cands[:, 2:10, 2] == 1).all()  # base_motion and eef z moved
     chunk_policy = rc_policies.AdapterChunkPolicy(adapter)
     ep = run_episode(env, lambda o: chunk_policy(o, 1)[0], seed=0)
@@ -344,6 +374,79 @@ def test_lerobot_policy_reads_and_emits_its_datasets_layout(monkeypatch, tmp_pat
     del bad["action"]["control_mode"]
     with pytest.raises(DeasError, match="action parts"):
         rc_views.lerobot_view(bad, "bad.json")
+
+
+def test_switch_thresholds_come_from_the_datas_range(tmp_path) -> None:
+    """RoboCasa 1.0's converted data keeps the env's -1 / +1 and its modality.json has no range:
+    an output of 0.3 is a +1 (the old (0, 1) assumption, threshold 0.5, made it -1)."""
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import PolicyProcessorPipeline, UnnormalizerProcessorStep
+
+    mod = dbl.PANDA_OMRON_MODALITY
+    mode = mod["action"]["control_mode"]["start"]
+    low, high = -np.ones(12), np.ones(12)
+    view = rc_views.lerobot_view(mod, "m.json", (low, high, "stats"))
+    assert view.thresholds == ((GRIPPER, 0.0), (MODE, 0.0)) and "the data's range [-1, 1]" in view.source
+    env_action = view.to_env(torch.full((1, 12), 0.3))
+    assert env_action[0, GRIPPER] == 1 and env_action[0, MODE] == 1
+    arm_only = high.copy()
+    arm_only[mode] = -1.0  # a task that never drives the base: the switch is -1 in every frame
+    assert rc_views.lerobot_view(mod, "m.json", (low, arm_only, "stats")).thresholds[1] == (MODE, 0.0)
+    zeros = low.copy()
+    zeros[mode] = arm_only[mode] = 0.0  # constant 0: a 0 / 1 switch
+    assert rc_views.lerobot_view(mod, "m.json", (zeros, arm_only, "stats")).thresholds[1] == (MODE, 0.5)
+    ones = low.copy()
+    ones[mode] = 1.0
+    with pytest.raises(DeasError, match=r"'control_mode' is 1 in every frame .* does not say whether"):
+        rc_views.lerobot_view(mod, "m.json", (ones, high, "stats"))
+    with pytest.raises(DeasError, match="has 4 action dims"):
+        rc_views.lerobot_view(mod, "m.json", (low[:4], high[:4], "stats"))
+    # the policy's own saved postprocessor (its training data's statistics) comes first
+    step = UnnormalizerProcessorStep(
+        features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(12,))},
+        norm_map={FeatureType.ACTION: NormalizationMode.MIN_MAX},
+        stats={"action": {"min": torch.zeros(12), "max": torch.ones(12)}},
+    )
+    where = tmp_path / "meta" / "modality.json"
+    where.parent.mkdir()
+    (where.parent / "stats.json").write_text(json.dumps({"action": {"min": low.tolist(), "max": high.tolist()}}))
+    found = rc_policies.data_action_range(str(where), PolicyProcessorPipeline(steps=[step]))
+    assert found[:2] == ([0.0] * 12, [1.0] * 12) and "postprocessor" in found[2]
+    assert rc_policies.data_action_range(str(where))[:2] == (low.tolist(), high.tolist())
+    (where.parent / "stats.json").write_text("{")
+    with pytest.raises(DeasError, match="stats.json: not readable JSON"):
+        rc_policies.data_action_range(str(where))
+    (where.parent / "stats.json").write_text(json.dumps({"observation.state": {}}))
+    with pytest.raises(DeasError, match="stats.json: has no action min / max"):
+        rc_policies.data_action_range(str(where))
+
+
+def test_groot_n16_nested_policy_gets_the_nested_form(monkeypatch, tmp_path) -> None:
+    """N1.6's Gr00tPolicy asserts "video" in observation: the recipe regroups its flat keys; the sim
+    wrapper keeps them flat. Both give the flat N1.5 policy's candidates."""
+    dbl.install(monkeypatch, tmp_path, V10)
+    n16 = dbl.Gr00tN16Policy()
+    with pytest.raises(AssertionError, match="must contain a 'video' key"):
+        n16.get_action({"video.left_view": np.zeros((1, 1, 4, 4, 3), np.uint8)})
+    views = {}
+    for name, policy in (
+        ("n15", dbl.Gr00tPolicy()),
+        ("n16", n16),
+        ("sim", dbl.Gr00tSimPolicyWrapper(n16)),
+    ):
+        views[name] = rc_policies.robocasa_adapter(rc_policies.LoadedPolicy(policy, kind="gr00t"))
+    assert views["n16"].view.nested and not views["sim"].view.nested and not views["n15"].view.nested
+    assert views["n16"].view.language_key == "annotation.human.task_description"
+    env = _env(view=views["n16"].view)
+    obs = as_policy_batch(env.reset(0))
+    assert "policy.state.gripper_qpos" in obs and not any(k == "policy.video" for k in obs)  # stored flat
+    cands = {k: a.sample_chunks(obs, 3, torch.Generator().manual_seed(0)) for k, a in views.items() if k != "n15"}
+    torch.testing.assert_close(cands["n16"], cands["sim"])
+    flat_env = _env(view=views["n15"].view)
+    flat = views["n15"].sample_chunks(as_policy_batch(flat_env.reset(0)), 3, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(cands["n16"], flat)
+    chunk_policy = rc_policies.AdapterChunkPolicy(views["n16"])
+    assert run_episode(env, lambda o: chunk_policy(o, 1)[0], seed=0).succeeded
 
 
 def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path) -> None:
@@ -390,7 +493,7 @@ def test_every_method_scores_the_actions_the_env_executes(monkeypatch, tmp_path)
 
 # ---- the commands end to end on the double ----------------------------------------------------------
 @pytest.mark.filterwarnings("ignore:This process .* is multi-threaded, use of fork:DeprecationWarning")
-@pytest.mark.parametrize("version", dbl.VERSIONS)
+@pytest.mark.parametrize("version", RUN_VERSIONS)
 def test_collect_and_evaluate_with_a_groot_policy(monkeypatch, tmp_path, capsys, version) -> None:
     from deas_vla.cli import main
     from deas_vla.data.load import load_rollouts

@@ -631,6 +631,11 @@ class Gr00tAdapter(PolicyAdapter):
         }
 
 
+def gr00t_api(policy: Any, modality: Mapping[str, Any] | None) -> str:
+    """``"N1.5"`` or ``"N1.6+"`` for a GR00T policy whose ``get_modality_config()`` is ``modality``."""
+    return _api(policy, {g: Gr00tAdapter._keys(modality, g) for g in ("video", "state", "action")})
+
+
 def inner_model(policy: Any) -> Any:
     """The in-process model behind ``policy``: ``policy.model`` (N1.5 / N1.6 ``Gr00tPolicy``), else
     through wrappers' ``.policy`` (N1.6 ``Gr00tSimPolicyWrapper`` keeps it at ``policy.policy.model``);

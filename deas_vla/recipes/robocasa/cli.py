@@ -5,7 +5,9 @@ DEAS evaluation, csmile-1006/DEAS-Isaac-GR00T ``scripts/eval_policy_robocasa.py`
 
 - the 24 atomic tasks under their RoboCasa 0.2 names and the 1.0 names (1.0 renamed ``PnP*`` to
   ``PickPlace*`` and folded the door tasks into ``OpenCabinet`` / ``CloseCabinet``, without
-  aliases), with each version's horizon (``dataset_registry.py``), and the paper's four tasks;
+  aliases), with each version's horizon (``dataset_registry.py`` of 0.2, of 1.0.0 = tag ``v1.0``
+  and of 1.0.1, which raised every 1.0.0 horizon 1.5x; the installed ``robocasa.__version__``
+  picks the table, another version is refused without ``--max-steps``), and the paper's four tasks;
 - ``robocasa.utils.env_utils.create_env(env_name, robots="PandaOmron", camera_names=[left, right,
   wrist], camera_widths/heights, seed, obj_instance_split, layout_and_style_ids | layout_ids +
   style_ids)`` (1.0 adds ``split``), control at 20 Hz, success from ``env._check_success()``
@@ -39,15 +41,21 @@ critic sees a candidate:
   names (GR00T N1.5's RoboCasa data config and the DEAS data: ``video.left_view`` ...,
   ``annotation.human.action.task_description``; RoboCasa 1.0's gym wrapper:
   ``video.robot0_agentview_left`` ..., ``annotation.human.task_description``; without a modality
-  config the former). Its action parts are requested in :data:`ACTION_PARTS` order by name
-  (``action_keys=``, checked), and ``gripper_close`` / ``control_mode`` (``{0, 1}``) become
-  ``-1 / +1`` as RoboCasa's ``unmap_action`` does (``< 0.5`` is ``-1``);
+  config the former). An N1.6+ ``Gr00tPolicy`` (or a ``PolicyClient`` of a server started without
+  ``--use-sim-policy-wrapper``) gets the same parts regrouped as its nested
+  ``{"video", "state", "language"}`` form, the sim wrapper the flat keys. Its action parts are
+  requested in :data:`ACTION_PARTS` order by name (``action_keys=``, checked), and
+  ``gripper_close`` / ``control_mode`` (``{0, 1}``) become ``-1 / +1`` as RoboCasa's
+  ``unmap_action`` does (``< 0.5`` is ``-1``);
 - a ``lerobot:`` policy reads and emits its training data's layout, taken from that dataset's
   ``meta/modality.json`` (``--modality``, else found beside the checkpoint or through its
   ``train_config.json``; refused without one): ``observation.state`` in its column order, its image
   keys, and actions in its column order (RoboCasa 1.0 / DEAS data: base_motion, control_mode,
-  end_effector_position, end_effector_rotation, gripper_close) mapped back to the env's;
-  ``robocasa collect`` writes such a file for its own rollouts;
+  end_effector_position, end_effector_rotation, gripper_close) mapped back to the env's, each
+  switch ``-1`` below the midpoint of its ``range`` or, without one (RoboCasa 1.0's converted
+  data keeps the env's ``-1 / +1`` and names no range), of the values the data holds (the
+  policy's saved postprocessor statistics, else the ``stats.json`` beside ``modality.json``;
+  refused when neither says); ``robocasa collect`` writes such a file for its own rollouts;
 - a ``<module>:<function>`` callable reads the recipe's LeRobot keys and emits env actions.
 
 Where episodes run: the configs inherit :class:`~deas_vla.recipes.parallel.ExecutorOptions`
@@ -76,6 +84,7 @@ from pathlib import Path
 from typing import Any
 
 from deas_vla.config import Command, option
+from deas_vla.errors import DeasError
 from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robocasa.env import (
     CAMERA_SIZE,
@@ -94,6 +103,7 @@ from deas_vla.recipes.robocasa.protocol import (
     eval_plan,
     find_task,
     horizon,
+    horizon_table,
     protocol_text,
     scene_protocol,
 )
@@ -174,10 +184,16 @@ class EvaluateConfig(RobocasaEnvOptions):
 
 
 def _cmd_tasks(cfg: TasksConfig) -> int:
-    print(f"{'RoboCasa 0.2':<24} {'RoboCasa 1.0':<30} {'horizon 0.2':>11} {'horizon 1.0':>11}  note")
+    print(
+        f"{'RoboCasa 0.2':<24} {'RoboCasa 1.0':<30} {'horizon 0.2':>11} {'horizon 1.0.0':>13} "
+        f"{'horizon 1.0.1':>13}  note"
+    )
     for t in TASKS:
         note = ("paper" if t.v02 in PAPER_TASKS else "") + ("" if t.exact else " closest 1.0 task")
-        print(f"{t.v02:<24} {t.v10:<30} {t.horizon_v02:>11} {t.horizon_v10:>11}  {note.strip()}")
+        print(
+            f"{t.v02:<24} {t.v10:<30} {t.horizon_v02:>11} {t.horizon_v100:>13} {t.horizon_v101:>13}  "
+            f"{note.strip()}"
+        )
     return 0
 
 
@@ -186,10 +202,13 @@ def _cmd_check(cfg: CheckConfig) -> int:
     if rc := _status_or_exit(cfg.task):
         return rc
     version = robocasa_version()
+    try:
+        steps = f"horizon {horizon(cfg.task, version)} (RoboCasa {horizon_table(version)}'s table)"
+    except DeasError as exc:
+        steps = f"horizon unknown ({exc})"
     print(
-        f"robocasa {version}: task {cfg.task} -> env {env_name(cfg.task, version)}, horizon "
-        f"{horizon(cfg.task, version)}\n  collection: {protocol_text(version, False)}\n"
-        f"  evaluation: {protocol_text(version, True)}"
+        f"robocasa {version}: task {cfg.task} -> env {env_name(cfg.task, version)}, {steps}\n"
+        f"  collection: {protocol_text(version, False)}\n  evaluation: {protocol_text(version, True)}"
     )
     return 0
 

@@ -105,9 +105,10 @@ def robocasa_status(task: str = "PnPCounterToMicrowave") -> tuple[Any | None, st
 
 
 def robocasa_version() -> str:
+    """The installed ``robocasa.__version__`` (``"unknown"`` without one: no horizon table fits it)."""
     import robocasa
 
-    return str(getattr(robocasa, "__version__", "1.0"))
+    return str(getattr(robocasa, "__version__", "unknown"))
 
 
 class RoboCasaEnv:
@@ -115,7 +116,7 @@ class RoboCasaEnv:
     (``reset(seed)``, ``step(a) -> (obs, reward, success, done)``, ``features()``), so the demo's
     episode loop, rollout writer and evaluation run on it unchanged."""
 
-    def __init__(self, config: RoboCasaConfig, env: Any = None, version: str = "1.0") -> None:
+    def __init__(self, config: RoboCasaConfig, env: Any = None, version: str = "1.0.1") -> None:
         """Create the task's kitchen with RoboCasa's ``create_env`` (scenes and objects from
         :func:`scene_protocol`), or wrap ``env``, an already made robosuite env with RoboCasa's
         observation keys (a ``PandaOmron`` robot), for ``version``."""
@@ -135,7 +136,7 @@ class RoboCasaEnv:
             raise DeasError(instructions.splitlines()[0])
         from robocasa.utils.env_utils import create_env
 
-        self.version = str(getattr(robocasa, "__version__", "1.0"))
+        self.version = robocasa_version()
         self.name = env_name(config.task, self.version)
         scenes = scene_protocol(self.version, config.unseen_objects)
         if config.scene is not None:

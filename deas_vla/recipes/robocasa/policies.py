@@ -108,6 +108,40 @@ def find_modality(loaded: LoadedPolicy, given: str | None) -> tuple[dict[str, An
     )
 
 
+def _min_max(stats: Any) -> tuple[list[float], list[float]] | None:
+    """``stats["action"]``'s ``min`` / ``max`` as flat lists (tensors, arrays or lists), or ``None``."""
+    entry = stats.get("action") if isinstance(stats, dict) else None
+    if not isinstance(entry, dict) or "min" not in entry or "max" not in entry:
+        return None
+
+    def flat(value: Any) -> list[float]:
+        return np.asarray(value.tolist() if hasattr(value, "tolist") else value, dtype=float).reshape(-1).tolist()
+
+    return flat(entry["min"]), flat(entry["max"])
+
+
+def data_action_range(modality_file: str, postprocessor: Any = None) -> Any:
+    """The per-dim min / max of the actions a ``lerobot:`` policy was trained on: from its saved
+    postprocessor's statistics (what its outputs are unnormalised with), else from the
+    ``stats.json`` beside the dataset's ``modality.json`` (RoboCasa's converter writes
+    ``meta/stats.json``); ``None`` when neither has them."""
+    for step in getattr(postprocessor, "steps", None) or ():
+        found = _min_max(getattr(step, "stats", None))
+        if found:
+            return (*found, f"{type(step).__name__} statistics of the policy's saved postprocessor")
+    path = Path(modality_file).parent / "stats.json"
+    if not path.is_file():
+        return None
+    try:
+        stats = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise DeasError(f"{path}: not readable JSON ({exc})") from exc
+    found = _min_max(stats)
+    if found is None:
+        raise DeasError(f"{path}: has no action min / max (expected {{\"action\": {{\"min\": [...], \"max\": [...]}}}})")
+    return (*found, str(path))
+
+
 def robocasa_adapter(loaded: LoadedPolicy, modality: str | None = None) -> Any:
     """``loaded`` in the recipe's vocabulary (:mod:`deas_vla.recipes.robocasa.cli`'s docstring): its
     view and its adapter, with GR00T's action parts requested in :data:`ACTION_PARTS` order."""
@@ -115,7 +149,7 @@ def robocasa_adapter(loaded: LoadedPolicy, modality: str | None = None) -> Any:
 
     if loaded.kind == "lerobot":
         mod, where = find_modality(loaded, modality)
-        view = lerobot_view(mod, where)
+        view = lerobot_view(mod, where, data_action_range(where, loaded.adapter_kwargs.get("postprocessor")))
         inner = as_adapter(loaded.policy, **loaded.adapter_kwargs)
     elif loaded.kind == "gr00t":
         if modality:

@@ -4,6 +4,7 @@ names with each version's horizon, the objects and scenes a collection or an eva
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -18,42 +19,44 @@ PAPER_TASKS = ("CoffeeSetupMug", "PnPCounterToMicrowave", "PnPMicrowaveToCounter
 
 @dataclass(frozen=True)
 class RoboCasaTask:
-    """An atomic task: its 0.2 name and horizon, its 1.0 name and horizon, and whether the 1.0
-    task is the same task or only the closest one."""
+    """An atomic task: its 0.2 name and horizon, its 1.0 name and its horizons in RoboCasa 1.0.0
+    (tag ``v1.0``) and 1.0.1 (commit 29f7ce88 raised every horizon 1.5x), each version's
+    ``dataset_registry.py``, and whether the 1.0 task is the same task or only the closest one."""
 
     v02: str
     v10: str
     horizon_v02: int
-    horizon_v10: int
+    horizon_v100: int
+    horizon_v101: int
     exact: bool = True
 
 
 _T = RoboCasaTask
 TASKS: tuple[RoboCasaTask, ...] = (
-    _T("PnPCounterToCab", "PickPlaceCounterToCabinet", 500, 750),
-    _T("PnPCabToCounter", "PickPlaceCabinetToCounter", 500, 450),
-    _T("PnPCounterToSink", "PickPlaceCounterToSink", 700, 600),
-    _T("PnPSinkToCounter", "PickPlaceSinkToCounter", 500, 900),
-    _T("PnPCounterToMicrowave", "PickPlaceCounterToMicrowave", 600, 1050),
-    _T("PnPMicrowaveToCounter", "PickPlaceMicrowaveToCounter", 500, 750),
-    _T("PnPCounterToStove", "PickPlaceCounterToStove", 500, 600),
-    _T("PnPStoveToCounter", "PickPlaceStoveToCounter", 500, 450),
-    _T("OpenSingleDoor", "OpenCabinet", 500, 1050, exact=False),
-    _T("CloseSingleDoor", "CloseCabinet", 500, 750, exact=False),
-    _T("OpenDoubleDoor", "OpenCabinet", 1000, 1050, exact=False),
-    _T("CloseDoubleDoor", "CloseCabinet", 700, 750, exact=False),
-    _T("OpenDrawer", "OpenDrawer", 500, 750),
-    _T("CloseDrawer", "CloseDrawer", 500, 450),
-    _T("TurnOnSinkFaucet", "TurnOnSinkFaucet", 500, 600),
-    _T("TurnOffSinkFaucet", "TurnOffSinkFaucet", 500, 300),
-    _T("TurnSinkSpout", "TurnSinkSpout", 500, 300),
-    _T("TurnOnStove", "TurnOnStove", 500, 450),
-    _T("TurnOffStove", "TurnOffStove", 500, 750),
-    _T("CoffeeSetupMug", "CoffeeSetupMug", 600, 600),
-    _T("CoffeeServeMug", "CoffeeServeMug", 600, 450),
-    _T("CoffeePressButton", "StartCoffeeMachine", 300, 300, exact=False),
-    _T("TurnOnMicrowave", "TurnOnMicrowave", 500, 450),
-    _T("TurnOffMicrowave", "TurnOffMicrowave", 500, 300),
+    _T("PnPCounterToCab", "PickPlaceCounterToCabinet", 500, 500, 750),
+    _T("PnPCabToCounter", "PickPlaceCabinetToCounter", 500, 300, 450),
+    _T("PnPCounterToSink", "PickPlaceCounterToSink", 700, 400, 600),
+    _T("PnPSinkToCounter", "PickPlaceSinkToCounter", 500, 600, 900),
+    _T("PnPCounterToMicrowave", "PickPlaceCounterToMicrowave", 600, 700, 1050),
+    _T("PnPMicrowaveToCounter", "PickPlaceMicrowaveToCounter", 500, 500, 750),
+    _T("PnPCounterToStove", "PickPlaceCounterToStove", 500, 400, 600),
+    _T("PnPStoveToCounter", "PickPlaceStoveToCounter", 500, 300, 450),
+    _T("OpenSingleDoor", "OpenCabinet", 500, 700, 1050, exact=False),
+    _T("CloseSingleDoor", "CloseCabinet", 500, 500, 750, exact=False),
+    _T("OpenDoubleDoor", "OpenCabinet", 1000, 700, 1050, exact=False),
+    _T("CloseDoubleDoor", "CloseCabinet", 700, 500, 750, exact=False),
+    _T("OpenDrawer", "OpenDrawer", 500, 500, 750),
+    _T("CloseDrawer", "CloseDrawer", 500, 300, 450),
+    _T("TurnOnSinkFaucet", "TurnOnSinkFaucet", 500, 400, 600),
+    _T("TurnOffSinkFaucet", "TurnOffSinkFaucet", 500, 200, 300),
+    _T("TurnSinkSpout", "TurnSinkSpout", 500, 200, 300),
+    _T("TurnOnStove", "TurnOnStove", 500, 300, 450),
+    _T("TurnOffStove", "TurnOffStove", 500, 500, 750),
+    _T("CoffeeSetupMug", "CoffeeSetupMug", 600, 400, 600),
+    _T("CoffeeServeMug", "CoffeeServeMug", 600, 300, 450),
+    _T("CoffeePressButton", "StartCoffeeMachine", 300, 200, 300, exact=False),
+    _T("TurnOnMicrowave", "TurnOnMicrowave", 500, 300, 450),
+    _T("TurnOffMicrowave", "TurnOffMicrowave", 500, 200, 300),
 )
 
 
@@ -91,9 +94,32 @@ def env_name(name: str, version: str) -> str:
     return t.v10
 
 
+#: the RoboCasa versions whose horizon tables the recipe holds
+KNOWN_VERSIONS = ("0.2.x", "1.0.0", "1.0.1")
+
+
+def horizon_table(version: str) -> str:
+    """Which table of :class:`RoboCasaTask` horizons RoboCasa ``version`` uses: ``"0.2"``, ``"1.0.0"``
+    or ``"1.0.1"``; another version is refused (its horizons are not known here)."""
+    if is_v02(version):
+        return "0.2"
+    parts = re.match(r"(\d+)\.(\d+)(?:\.(\d+))?", str(version))
+    number = tuple(int(x or 0) for x in parts.groups()) if parts else None
+    if number == (1, 0, 0):
+        return "1.0.0"
+    if number == (1, 0, 1):
+        return "1.0.1"
+    raise DeasError(
+        f"robocasa {version}: the recipe knows the task horizons of RoboCasa {', '.join(KNOWN_VERSIONS)} "
+        "(1.0.1 raised 1.0.0's by 1.5x), not this version's; pass --max-steps"
+    )
+
+
 def horizon(name: str, version: str) -> int:
+    """Task ``name``'s episode horizon in RoboCasa ``version`` (:func:`horizon_table`)."""
     t = find_task(name)
-    return t.horizon_v02 if is_v02(version) else t.horizon_v10
+    table = horizon_table(version)
+    return {"0.2": t.horizon_v02, "1.0.0": t.horizon_v100, "1.0.1": t.horizon_v101}[table]
 
 
 def object_split(version: str, unseen: bool) -> str:

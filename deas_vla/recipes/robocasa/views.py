@@ -5,7 +5,7 @@ recipe's LeRobot keys and GR00T's (:func:`to_lerobot`, :func:`to_groot`), each p
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -122,9 +122,12 @@ class PolicyView:
 
     ``kind``: ``gr00t`` (``state.<name>`` ``(1, d)`` arrays, ``video.<key>`` ``(1, H, W, 3)``),
     ``lerobot`` (``observation.state`` concatenated, images under their keys, ``task``) or ``env``
-    (the recipe's own observation, env actions). ``action_slices``: for each env part in
-    :data:`ACTION_PARTS` order, its ``(start, end)`` in the policy's action vector.
-    ``thresholds``: env dim -> the policy value below which that switch is ``-1``.
+    (the recipe's own observation, env actions). ``nested``: a GR00T N1.6+ ``Gr00tPolicy`` (or a
+    client of its server), which takes ``{"video": {k}, "state": {k}, "language": {k}}`` with
+    unprefixed keys; the flat keys are stored and :func:`nest` regroups them when the policy reads
+    them. ``action_slices``: for each env part in :data:`ACTION_PARTS` order, its ``(start, end)``
+    in the policy's action vector. ``thresholds``: env dim -> the policy value below which that
+    switch is ``-1``.
     """
 
     kind: str
@@ -135,6 +138,7 @@ class PolicyView:
     action_slices: tuple[tuple[int, int], ...] = ()
     thresholds: tuple[tuple[int, float], ...] = ()
     source: str = ""
+    nested: bool = False
 
     @property
     def cameras(self) -> tuple[str, ...]:
@@ -218,11 +222,38 @@ def _modality_keys(modality: Any, group: str) -> list[str]:
     return list(keys or [])
 
 
+def nest(obs: Mapping[str, Any], language_key: str) -> dict[str, Any]:
+    """Flat ``video.<k>`` / ``state.<k>`` / instruction entries as GR00T N1.6's nested observation
+    ``{"video": {k}, "state": {k}, "language": {language_key}}`` (what ``Gr00tSimPolicyWrapper`` does)."""
+    out: dict[str, Any] = {"video": {}, "state": {}, "language": {}}
+    for key, value in obs.items():
+        group, _, name = str(key).partition(".")
+        if group in ("video", "state") and name:
+            out[group][name] = value
+        elif key == language_key:
+            out["language"][key] = value
+    return out
+
+
+def takes_nested(policy: Any, modality: Any) -> bool:
+    """Whether a GR00T-style policy reads N1.6's nested observation: an N1.6+ ``Gr00tPolicy`` or a
+    ``PolicyClient`` (its server wraps the policy in ``Gr00tSimPolicyWrapper`` only when started with
+    ``--use-sim-policy-wrapper``; the default is the nested ``Gr00tPolicy``), not N1.5 and not the
+    sim wrapper itself (both take flat ``video.<k>`` / ``state.<k>`` keys). ``modality``: its
+    ``get_modality_config()``."""
+    from deas_vla.adapters.gr00t import gr00t_api
+
+    api = gr00t_api(policy, modality)
+    return api != "N1.5" and "Gr00tSimPolicyWrapper" not in {c.__name__ for c in type(policy).__mro__}
+
+
 def groot_view(policy: Any) -> PolicyView:
     """The view of a GR00T-style policy, from its modality config (GR00T N1.5's RoboCasa names
-    without one). Its action parts are asked for in :data:`ACTION_PARTS` order (``action_keys=``)."""
+    without one). Its action parts are asked for in :data:`ACTION_PARTS` order (``action_keys=``);
+    an N1.6+ policy that reads the nested form gets it (:func:`takes_nested`)."""
     get = getattr(policy, "get_modality_config", None)
     modality = get() if callable(get) else None
+    nested = takes_nested(policy, modality)
     where = f"{type(policy).__name__}'s modality config"
     strip = lambda k, g: k[len(g) + 1 :] if k.startswith(g + ".") else k  # noqa: E731
     state_names_ = [strip(k, "state") for k in _modality_keys(modality, "state")]
@@ -234,8 +265,10 @@ def groot_view(policy: Any) -> PolicyView:
     else:
         videos = tuple((cam, f"video.{VIEWS[cam]}") for cam in CAMERAS)
     lang = language[0] if language else GROOT_LANGUAGE
-    if not lang.startswith("annotation."):
-        lang = f"annotation.{lang}"
+    if not lang.startswith("annotation.") and not nested and all(
+        k.startswith(g + ".") for g in ("state", "video") for k in _modality_keys(modality, g)
+    ):
+        lang = f"annotation.{lang}"  # N1.5 flat names carry their group; N1.6 takes its key as it is
     actions = [strip(k, "action") for k in _modality_keys(modality, "action")]
     if actions and sorted(actions) != sorted(n for n, _ in ACTION_PARTS):
         raise DeasError(
@@ -247,13 +280,61 @@ def groot_view(policy: Any) -> PolicyView:
         videos=videos,
         language_key=lang,
         thresholds=tuple((d, 0.5) for d in BINARY_DIMS.values()),
-        source=f"GR00T parts {[n for n, _ in ACTION_PARTS]}, switches in {{0, 1}}",
+        source=f"GR00T parts {[n for n, _ in ACTION_PARTS]}, switches in {{0, 1}}"
+        + (", nested observations" if nested else ""),
+        nested=nested,
     )
 
 
-def lerobot_view(modality: Mapping[str, Any], where: str) -> PolicyView:
+#: an action column's per-dim minima and maxima and where they were read
+ActionRange = tuple[Sequence[float], Sequence[float], str]
+
+
+def switch_threshold(
+    name: str, start: int, declared: Any, action_range: ActionRange | None, where: str
+) -> tuple[float, str]:
+    """The policy value below which switch ``name`` (action column ``start``) is ``-1``, and where it
+    came from: the midpoint of its ``range`` in ``modality.json``, else of the values the data holds
+    (``action_range``: the action column's per-dim min / max). A switch constant in the data is
+    ``-1 / +1`` when it is ``-1`` and ``0 / 1`` when it is ``0``; anything else is refused.
+
+    RoboCasa 1.0's converted datasets keep the env's ``-1 / +1`` and their ``modality.json`` has no
+    ``range``, so assuming ``(0, 1)`` would turn every output in ``(0, 0.5)`` into ``-1``.
+    """
+    if declared:
+        lo, hi = float(declared[0]), float(declared[1])
+        if not lo < hi:
+            raise DeasError(f"{where}: action part {name!r} has range {list(declared)}, expected [low, high]")
+        return (lo + hi) / 2, "modality.json range"
+    if action_range is None:
+        raise DeasError(
+            f"{where}: action part {name!r} has no 'range' and no statistics of the data say which values its "
+            "switch takes (RoboCasa 1.0's converted datasets keep the env's -1 / +1, other data use 0 / 1): keep "
+            "the dataset's meta/stats.json beside its modality.json, or add \"range\": [low, high] to the part"
+        )
+    lows, highs, source = action_range
+    if start >= min(len(lows), len(highs)):
+        raise DeasError(
+            f"{where}: action part {name!r} starts at column {start}, but {source} has {len(lows)} action dims"
+        )
+    lo, hi = float(lows[start]), float(highs[start])
+    if lo < hi:
+        return (lo + hi) / 2, f"the data's range [{lo:g}, {hi:g}] ({source})"
+    if lo in (-1.0, 0.0):
+        return (0.0 if lo == -1.0 else 0.5), f"constant {lo:g} in the data ({source})"
+    raise DeasError(
+        f"{where}: action part {name!r} is {lo:g} in every frame ({source}), which does not say whether its "
+        "switch is -1 / +1 or 0 / 1: add \"range\": [low, high] to the part in modality.json"
+    )
+
+
+
+def lerobot_view(
+    modality: Mapping[str, Any], where: str, action_range: ActionRange | None = None
+) -> PolicyView:
     """The view of a LeRobot policy trained on a dataset whose ``meta/modality.json`` is ``modality``:
-    ``observation.state`` and the actions in its column order, its image keys."""
+    ``observation.state`` and the actions in its column order, its image keys, its switches'
+    thresholds (:func:`switch_threshold`; ``action_range``: the data's action min / max)."""
     try:
         state = sorted(
             ((n, int(p["start"]), int(p["end"])) for n, p in modality["state"].items()), key=lambda x: x[1]
@@ -280,15 +361,16 @@ def lerobot_view(modality: Mapping[str, Any], where: str) -> PolicyView:
         raise DeasError(
             f"{where}: action parts are {sorted(action)}; RoboCasa's {ROBOT} parts are {list(want)}"
         )
-    slices, thresholds = [], []
+    slices, thresholds, said = [], [], []
     for name, width in ACTION_PARTS:
         start, end, rng = action[name]
         if end - start != width:
             raise DeasError(f"{where}: action part {name!r} has width {end - start}, expected {width}")
         slices.append((start, end))
         if name in BINARY_DIMS:
-            lo, hi = (float(rng[0]), float(rng[1])) if rng else (0.0, 1.0)
-            thresholds.append((BINARY_DIMS[name], (lo + hi) / 2))
+            threshold, why = switch_threshold(name, start, rng, action_range, where)
+            thresholds.append((BINARY_DIMS[name], threshold))
+            said.append(f"{name} < {threshold:g} is -1 ({why})")
     order = [n for n, _ in sorted(action.items(), key=lambda kv: kv[1][0])]
     return PolicyView(
         kind="lerobot",
@@ -298,7 +380,7 @@ def lerobot_view(modality: Mapping[str, Any], where: str) -> PolicyView:
         action_dim=max(e for _, e, _ in action.values()),
         action_slices=tuple(slices),
         thresholds=tuple(thresholds),
-        source=f"{where}: actions {order}",
+        source=f"{where}: actions {order}; {'; '.join(said)}",
     )
 
 
@@ -390,7 +472,8 @@ class _RoboCasaAdapter:
         return self.view.to_env(chunks)
 
     def _obs(self, obs: Any) -> Any:
-        return _policy_obs(obs, channels_first=self.view.kind == "lerobot")
+        mine = _policy_obs(obs, channels_first=self.view.kind == "lerobot")
+        return nest(mine, self.view.language_key) if self.view.nested else mine
 
     def sample_chunks(self, obs: Any, n: int, generator: Any = None) -> Any:
         return self._convert(self.inner.sample_chunks(self._obs(obs), n, generator))
