@@ -771,3 +771,42 @@ def test_device_flag_is_checked(data, capsys):
     if not torch.cuda.is_available():  # accelerate used to fall back to the CPU without a word
         assert "--device cuda: torch sees no CUDA GPU" in _error_line(capsys, [*argv, "--device", "cuda"])
     assert not (data["tmp"] / "device").exists()
+
+
+def _mount_tmpfs(folder: Path, size: str) -> bool:
+    """A real small filesystem at ``folder`` (root only); False where it cannot be mounted."""
+    folder.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        return False
+    return (
+        subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(folder)]).returncode == 0
+    )
+
+
+def test_a_full_disk_while_checkpointing_keeps_the_previous_checkpoint_and_resume_ends_bit_identical(
+    data, whole, tmp_path, monkeypatch
+):
+    """ENOSPC on a real 8 MiB tmpfs filled up after the step-3 checkpoint (root only, else skipped)."""
+    from deas_vla.finetune import finetune
+
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "8m"):
+        pytest.skip("needs root and mount to make a real small filesystem")
+    try:
+        out = disk / "run"
+        _cut_after_step_3(data, out, monkeypatch)
+        step3 = out / "checkpoints" / "step-00000003"
+        before = {f.name: f.read_bytes() for f in step3.iterdir()}
+        st = os.statvfs(disk)
+        (disk / "filler").write_bytes(b"\0" * (st.f_bavail * st.f_frsize - 256 * 1024))
+        with pytest.raises(
+            DeasError, match=r"cannot write the checkpoint of step 6 \(No space left on device\)"
+        ):
+            finetune(_cfg(data, **_resume_kw(data), output=str(out), resume=True))
+        assert {f.name: f.read_bytes() for f in step3.iterdir()} == before
+        assert sorted(p.name for p in (out / "checkpoints").iterdir()) == ["step-00000003"]
+        (disk / "filler").unlink()
+        resumed = finetune(_cfg(data, **_resume_kw(data), output=str(out), resume=True))
+        assert _same_weights(whole, resumed)
+    finally:
+        subprocess.run(["umount", str(disk)])
