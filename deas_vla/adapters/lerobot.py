@@ -23,8 +23,12 @@ Per family (chosen by ``policy.name``):
   SmolVLA, the state) runs once per observation; its KV cache is repeated ``N`` times along the
   batch and the ``N`` denoising runs go in one batch. ``shared_prefix=False`` falls back to batch
   repetition with the same noise (for checking). Real-time chunking guidance is not applied.
-* any other policy: the preprocessed batch is repeated ``N`` times and ``predict_action_chunk``
-  runs once on it, with torch's global RNG seeded from the sampler's generator.
+* ``groot`` (GR00T N1.7, LeRobot's port): :mod:`deas_vla.adapters.lerobot_groot`, the backbone
+  once, the action head on ``N`` repeated feature rows.
+* ``gaussian_actor``, ``tdmpc``, ``vqbet``, ``multi_task_dit`` are refused (:data:`REFUSED` says why).
+* any other policy: the raw observation is repeated ``N`` times, preprocessed, and
+  ``predict_action_chunk`` runs once on the ``B * N`` rows, with torch's global RNG seeded from the
+  sampler's generator (:class:`RepeatedObservationAdapter`).
 """
 
 from __future__ import annotations
@@ -210,6 +214,62 @@ class LeRobotAdapter(PolicyAdapter):
 
     def reset(self) -> None:
         self.policy.reset()
+
+    def _batched(self, obs: Any) -> tuple[dict[str, Any], int]:
+        """The raw observation with a batch dim on every input (one observation: ``B = 1``)."""
+        if not isinstance(obs, Mapping):
+            raise DeasError(f"{self.name}: observation is a {type(obs).__name__}, expected a dict of tensors")
+        rows = self._check_shapes(obs)
+        out = dict(obs)
+        for key, feature in self.policy.config.input_features.items():
+            value = out.get(key)
+            if torch.is_tensor(value) and value.ndim == len(feature.shape):
+                out[key] = value.unsqueeze(0)
+        if isinstance(out.get(TASK), str):
+            out[TASK] = [out[TASK]]
+        return out, rows or 1
+
+
+class RepeatedObservationAdapter(LeRobotAdapter):
+    """Any other chunk policy: the raw observation repeated ``N`` times before its preprocessor.
+
+    Repeating the preprocessed batch is wrong for processors whose outputs are not one row per
+    observation (Qwen-VL ``pixel_values`` are flattened per patch), so the ``B * N`` rows go through
+    the preprocessor, ``predict_action_chunk`` and the postprocessor as ``B * N`` observations.
+    """
+
+    @torch.no_grad()
+    def sample_chunks(self, obs: Any, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        raw, b = self._batched(obs)
+        batch, rows = self._preprocess(repeat_batch(raw, n, b))
+        if rows != b * n:
+            raise DeasError(f"{self.name}: the preprocessor made {rows} rows of {b} observations x {n}")
+        actions = self._predict(batch, rows, generator)
+        if not torch.is_tensor(actions) or actions.ndim != 3 or actions.shape[0] != rows:
+            shape = tuple(actions.shape) if torch.is_tensor(actions) else type(actions).__name__
+            raise DeasError(
+                f"{self.name}: predict_action_chunk returned {shape} for {rows} rows, expected ({rows}, H, A)"
+            )
+        out = torch.as_tensor(self.postprocessor(actions)).float()
+        return out.reshape(b, n, *out.shape[1:])
+
+
+# Policy types the generic path cannot drive, with the reason (make_lerobot_adapter refuses them).
+REFUSED = {
+    "gaussian_actor": "it predicts one action per step (its predict_action_chunk raises NotImplementedError)",
+    "tdmpc": (
+        "it plans one step at a time with MPC from observation queues that only select_action fills, and "
+        "predict_action_chunk returns (horizon, B, A), time first"
+    ),
+    "vqbet": (
+        "predict_action_chunk reads an n_obs_steps observation history from queues that only select_action "
+        "fills, one history per batch row"
+    ),
+    "multi_task_dit": (
+        "predict_action_chunk reads an n_obs_steps observation history from queues that only select_action "
+        "fills, one history per batch row"
+    ),
+}
 
 
 class ACTAdapter(LeRobotAdapter):
@@ -481,7 +541,8 @@ class FlowMatchingVLAAdapter(LeRobotAdapter):
 
 
 def make_lerobot_adapter(policy: Any, **kwargs: Any) -> LeRobotAdapter:
-    """The adapter for ``policy.name``: diffusion, act, smolvla / pi0 / pi05, groot, or batch repetition."""
+    """The adapter for ``policy.name``: diffusion, act, smolvla / pi0 / pi05, groot, a refusal
+    (:data:`REFUSED`), or repetition of the raw observation."""
     name = getattr(policy, "name", None)
     if name == "diffusion":
         return DiffusionAdapter(policy, **kwargs)
@@ -493,4 +554,6 @@ def make_lerobot_adapter(policy: Any, **kwargs: Any) -> LeRobotAdapter:
         from deas_vla.adapters.lerobot_groot import GrootAdapter
 
         return GrootAdapter(policy, **kwargs)
-    return LeRobotAdapter(policy, **kwargs)
+    if name in REFUSED:
+        raise DeasError(f"LeRobot policy type {name!r} cannot be value-guided: {REFUSED[name]}")
+    return RepeatedObservationAdapter(policy, **kwargs)

@@ -34,7 +34,7 @@ from typing import Any
 import torch
 
 from deas_vla.adapters.base import repeat_batch, seeded_global_rng, weights_digest
-from deas_vla.adapters.lerobot import TASK, LeRobotAdapter
+from deas_vla.adapters.lerobot import LeRobotAdapter
 from deas_vla.errors import DeasError, require
 from deas_vla.pooling import masked_mean
 
@@ -128,19 +128,6 @@ class GrootAdapter(LeRobotAdapter):
                     f"camera of policy.config.input_features); observation keys: {sorted(map(str, obs))}"
                 )
         return super()._preprocess(obs)
-
-    def _batched(self, obs: Any) -> tuple[dict[str, Any], int]:
-        """The raw observation with a batch dim on every input (one observation: ``B = 1``)."""
-        rows = self._check_shapes(obs)
-        features = self.policy.config.input_features
-        out = dict(obs)
-        for key, feature in features.items():
-            value = out.get(key)
-            if torch.is_tensor(value) and value.ndim == len(feature.shape):
-                out[key] = value.unsqueeze(0)
-        if isinstance(out.get(TASK), str):
-            out[TASK] = [out[TASK]]
-        return out, rows or 1
 
     # ---- the model in pieces --------------------------------------------------------------------
     def _autocast(self) -> Any:
