@@ -7,6 +7,12 @@ cleanrl's ``Args`` dataclass is its whole CLI; the run function receives the con
 argparse namespace. Modules are imported only to build the parser, so they must not import heavy
 optional packages at module level. Names with a space (``"robocasa collect"``) are subcommands of
 a group.
+
+Other installed distributions add commands through the entry-point group ``deas_vla.commands``
+(name: the command, value: ``module:COMMANDS``); the ``lerobot_policy_deas`` plugin adds
+``guided`` this way, so the core never imports the plugin (which imports the core). Such a
+module may import heavy packages: it is loaded only when its command is named, or when every
+command is listed (``deas-vla --help``).
 """
 
 from __future__ import annotations
@@ -15,6 +21,7 @@ import argparse
 import dataclasses
 import importlib
 import math
+import os
 import sys
 import typing
 from collections.abc import Callable
@@ -30,16 +37,49 @@ _MODULES = [
     "deas_vla.embeddings.cache",
     "deas_vla.train",
     "deas_vla.finetune",
-    "deas_vla.guided",
     "deas_vla.serve.command",
     "deas_vla.recipes.demo.cli",
     "deas_vla.recipes.robocasa.cli",
 ]
 
 
-def commands() -> list[Command]:
-    """Every registered command, in help order."""
-    return [c for m in _MODULES for c in importlib.import_module(m).COMMANDS]
+# Entry-point group of the commands other distributions add.
+PLUGIN_GROUP = "deas_vla.commands"
+# Commands that a distribution of this repository adds, and how to install it.
+PLUGIN_INSTALL = {
+    "guided": "the lerobot_policy_deas plugin: pip install -e ./lerobot_policy_deas (from the deas-vla "
+    "repository; `make setup` installs it)",
+}
+
+
+def commands(name: str | None = None) -> list[Command]:
+    """Every registered command, in help order; with ``name`` (the first word of the command
+    line), the plugins' commands other than ``name`` are left unloaded."""
+    found = [c for m in _MODULES for c in importlib.import_module(m).COMMANDS]
+    for ep in _plugin_entry_points():
+        if name is None or ep.name == name:
+            found += _load_plugin(ep)
+    return found
+
+
+def _plugin_entry_points() -> list[Any]:
+    from importlib.metadata import entry_points
+
+    return sorted(entry_points(group=PLUGIN_GROUP), key=lambda ep: ep.name)
+
+
+def _load_plugin(ep: Any) -> list[Command]:
+    try:
+        return list(ep.load())
+    except ModuleNotFoundError as exc:
+        raise DeasError(
+            f"deas-vla {ep.name} (from {ep.value}) needs {exc.name}, which is not installed"
+            + (": pip install 'deas-vla[lerobot]'" if (exc.name or "").startswith("lerobot") else "")
+        ) from exc
+
+
+def _first_word(argv: list[str]) -> str | None:
+    return next((a for a in argv if not a.startswith("-")), None)
 
 
 def _finite_float(text: str) -> float:
@@ -119,14 +159,18 @@ def config_from_args(cls: type, args: argparse.Namespace) -> Any:
     return cls(**values)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``deas-vla`` parser; ``command`` (the first word of the command line) loads only that
+    plugin command (see the module docstring)."""
+    if command in PLUGIN_INSTALL and not any(ep.name == command for ep in _plugin_entry_points()):
+        raise DeasError(f"deas-vla {command} needs {PLUGIN_INSTALL[command]}, which is not installed")
     parser = argparse.ArgumentParser(
         prog="deas-vla", description="DEAS value-guided sampling for chunk-predicting robot policies."
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     groups: dict[str, argparse._SubParsersAction] = {}
-    for cmd in commands():
+    for cmd in commands(command):
         group, _, name = cmd.name.rpartition(" ")
         where = sub
         if group:
@@ -148,16 +192,26 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse(argv: list[str] | None = None) -> tuple[Command, Any]:
     """``argv`` -> (command, its config); argparse exits with status 2 on a malformed flag."""
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    args = build_parser(_first_word(argv)).parse_args(argv)
     cmd: Command = args._command
     return cmd, config_from_args(cmd.config, args)
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    try:
+        parser = build_parser(_first_word(argv))
+    except DeasError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    args = parser.parse_args(argv)
     cmd: Command = args._command
     try:
         return int(cmd.run(config_from_args(cmd.config, args)) or 0)
+    except BrokenPipeError:  # the reader of stdout went away (`deas-vla inspect ... | head`)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no second error at exit
+        return 128 + 13  # what a shell reports for a command stopped by SIGPIPE, without a message
     except DeasError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

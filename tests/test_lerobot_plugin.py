@@ -224,13 +224,17 @@ def test_lerobot_discovers_the_plugin_by_its_distribution_name(caplog):
     assert [type(s).__name__ for s in post.steps] == ["DeviceProcessorStep"]
 
 
-def test_guided_command_imports_lerobot_lazily():
+def test_guided_command_comes_from_the_plugin_and_other_commands_do_not_load_it():
+    """The plugin registers `guided` under deas-vla's entry-point group; the core never imports the
+    plugin, and a command line naming another command loads neither the plugin nor lerobot."""
     code = (
-        "import sys, deas_vla, deas_vla.guided; from deas_vla import cli; cli.build_parser(); "
+        "import sys, deas_vla; from deas_vla import cli; cli.build_parser('score'); cli.parse(['inspect', '--dataset', 'x']); "
         "print(sorted(m for m in sys.modules if m.split('.')[0] in ('lerobot', 'lerobot_policy_deas')))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+    command, cfg = cli.parse(["guided", "--policy", "p", "--critic", "c"])
+    assert command.run.__module__ == "lerobot_policy_deas.guided" and cfg.output == "guided"
 
 
 def test_guided_folder_holds_config_processors_base_and_critic(built):
@@ -411,7 +415,7 @@ def _critic(folder: Path, *, action_dim: int = 2, key: str = "observation.enviro
 @pytest.mark.parametrize(
     ("damage", "file", "words"),
     [
-        (lambda g: shutil.rmtree(g / "base"), "base/config.json", "not found"),
+        (lambda g: shutil.rmtree(g / "base"), "base", "not found"),
         (lambda g: (g / "base/model.safetensors").unlink(), "base/model.safetensors", "not found"),
         (
             lambda g: (g / "base/policy_preprocessor.json").unlink(),
@@ -526,3 +530,74 @@ def test_lerobot_eval_runs_the_guided_policy_on_batched_pusht(built):
     assert overall["pc_success"] == pytest.approx(100 * np.mean(per_task["successes"]))
     assert overall["avg_sum_reward"] == pytest.approx(np.mean(per_task["sum_rewards"]))
     assert f"'pc_success': {overall['pc_success']}" in log
+
+
+# ---- guided: what is checked when the folder is written (issue 31, cases 7 and 8) ------------------
+def _critic_of(folder: Path, *, state_dim: int = 2, embedding_dim: int = 16, horizon: int = HORIZON) -> Path:
+    cfg = CriticConfig(
+        embedding_dim=embedding_dim,
+        state_dim=state_dim,
+        action_dim=2,
+        horizon=horizon,
+        q_hidden=(8,),
+        v_hidden=(8,),
+        embedding_fingerprint={"source": "column", "key": "observation.environment_state", "dim": embedding_dim},
+    )
+    Critic(cfg).save_pretrained(folder)
+    return folder
+
+
+@pytest.mark.parametrize(
+    ("widths", "words"),
+    [
+        ({"state_dim": 3}, "reads the state 'observation.state' as 3 values per observation, but the base policy"),
+        ({"embedding_dim": 12}, "reads the embedding column 'observation.environment_state' as 12 values"),
+    ],
+    ids=["state", "embedding"],
+)
+def test_a_critic_whose_input_widths_do_not_fit_the_policy_is_refused_when_written(
+    built, tmp_path, capsys, widths, words
+):
+    critic = _critic_of(tmp_path / "critic", **widths)
+    out = tmp_path / "g"
+    assert cli.main(["guided", "--policy", str(built["base"]), "--critic", str(critic), "--output", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: {critic / 'config.json'}: ") and words in lines[0], lines
+    assert not out.exists() and not list(tmp_path.glob(".g.tmp-*"))
+
+
+def test_guided_errors_name_the_users_critic_not_the_temporary_copy(built, tmp_path, capsys):
+    critic = _critic_of(tmp_path / "long", horizon=20)  # longer than the base policy's 15-step chunks
+    out = tmp_path / "g"
+    assert cli.main(["guided", "--policy", str(built["base"]), "--critic", str(critic), "--output", str(out)]) == 2
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and str(critic / "config.json") in lines[0] and "horizon" in lines[0], lines
+    assert ".tmp-" not in lines[0] and not out.exists()
+
+
+def test_a_killed_guided_run_leaves_a_temporary_folder_the_next_run_removes(built, tmp_path):
+    import signal
+    import time
+
+    out = tmp_path / "g"
+    argv = ["guided", "--policy", str(built["base"]), "--critic", str(built["critic"]), "--output", str(out)]
+    code = f"import sys; from deas_vla.cli import main; sys.exit(main({argv!r}))"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 240
+    while not list(tmp_path.glob(".g.tmp-*")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.01)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    left = list(tmp_path.glob(".g.tmp-*"))
+    assert left == [tmp_path / f".g.tmp-{proc.pid}"], "the run finished before it could be killed"
+    assert cli.main(argv + ["--overwrite"]) == 0
+    assert (out / "config.json").is_file() and not list(tmp_path.glob(".g.tmp-*"))
+
+
+def test_a_guided_config_cut_short_is_one_error_naming_the_file(built, tmp_path):
+    guided = _copy(built, tmp_path)
+    text = (guided / "config.json").read_text()
+    (guided / "config.json").write_text(text[: len(text) // 2])
+    with pytest.raises(DeasError, match=r"guided/config.json: not readable JSON \(") as info:
+        _load(guided)
+    assert "\n" not in str(info.value)

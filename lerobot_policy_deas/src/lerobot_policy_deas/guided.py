@@ -15,22 +15,30 @@ default, copies of the base checkpoint (``base/``: every top-level file, process
 of the critic (``critic/``: config, weights, card). ``--no-copy`` records their absolute paths
 instead. The folder is written beside ``--output`` and loaded back with the plugin exactly as
 ``lerobot-eval`` will load it before it is moved into place, so a folder that exists is one that
-loads. lerobot is imported only when the command runs.
+loads; before that, the critic's state and embedding widths are checked against the base
+policy's input features (:func:`~lerobot_policy_deas.modeling_deas.check_fit`), and the
+temporary folders of killed runs are swept.
+
+The command lives in the plugin (it needs the plugin's classes, and the plugin needs the core), so
+no import crosses from the core to the plugin: the plugin's distribution registers it under the
+``deas_vla.commands`` entry-point group, which :mod:`deas_vla.cli` reads.
 """
 
 from __future__ import annotations
 
-import contextlib
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
 from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
+from deas_vla.staging import replace_folder, temporary_beside
+
+from . import modeling_deas as modeling
+from .configuration_deas import DeasConfig
+from .processor_deas import make_deas_pre_post_processors
 
 CRITIC_FILES = ("config.json", "model.safetensors", "README.md")
-PLUGIN_HINT = "pip install -e ./lerobot_policy_deas (from the deas-vla repository; `make setup` installs it)"
 
 
 @dataclass
@@ -59,22 +67,6 @@ class GuidedConfig:
     overwrite: bool = option(False, help="replace an existing --output folder")
 
 
-def _plugin():
-    """The plugin's modeling module (imports lerobot), or a DeasError saying what to install."""
-    from deas_vla.errors import require
-
-    require("lerobot", "lerobot", "deas-vla guided")
-    try:
-        from lerobot_policy_deas import modeling_deas
-    except ModuleNotFoundError as exc:
-        if exc.name != "lerobot_policy_deas":
-            raise  # a dependency of the plugin: keep its own message
-        raise DeasError(
-            f"deas-vla guided needs the lerobot_policy_deas plugin, which is not installed: {PLUGIN_HINT}"
-        ) from exc
-    return modeling_deas
-
-
 def _copy_files(src: Path, dst: Path, names: tuple[str, ...] | None = None) -> None:
     """Copy the top-level files of ``src`` (or only ``names``, those present) into ``dst``."""
     dst.mkdir(parents=True)
@@ -85,10 +77,6 @@ def _copy_files(src: Path, dst: Path, names: tuple[str, ...] | None = None) -> N
 
 def write_guided(cfg: GuidedConfig) -> Path:
     """Write the guided folder ``cfg.output``; returns its path. Fails with one DeasError line."""
-    modeling = _plugin()
-    from lerobot_policy_deas.configuration_deas import DeasConfig
-    from lerobot_policy_deas.processor_deas import make_deas_pre_post_processors
-
     base_dir, critic_dir, out = Path(cfg.policy).expanduser(), Path(cfg.critic).expanduser(), Path(cfg.output)
     if not base_dir.is_dir():
         raise DeasError(
@@ -118,9 +106,7 @@ def write_guided(cfg: GuidedConfig) -> Path:
     )
     modeling.check_fit(config, base_cfg, critic, base_dir, critic_dir)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
+    tmp = temporary_beside(out, "tmp")
     try:
         tmp.mkdir()
         if cfg.copy:
@@ -135,14 +121,29 @@ def write_guided(cfg: GuidedConfig) -> Path:
         post.save_pretrained(tmp)
         (tmp / "README.md").write_text(_card(config, out))
         # Load it back the way lerobot-eval will (same class, same checks) before it goes into place.
-        modeling.DeasPolicy.from_pretrained(tmp)
-        if out.exists():
-            shutil.rmtree(out) if out.is_dir() else out.unlink()
-        os.replace(tmp, out)
+        try:
+            modeling.DeasPolicy.from_pretrained(tmp)
+        except DeasError as exc:  # name the user's folders, not the temporary copies
+            raise DeasError(_user_paths(str(exc), tmp, base_dir, critic_dir, out)) from exc
+        replace_folder(tmp, out)
+    except OSError as exc:
+        raise DeasError(
+            f"--output {out}: cannot write the guided folder ({exc.strerror or exc}); nothing was written there"
+        ) from exc
     finally:
-        with contextlib.suppress(OSError):
-            shutil.rmtree(tmp)
+        shutil.rmtree(tmp, ignore_errors=True)
     return out
+
+
+def _user_paths(message: str, tmp: Path, base_dir: Path, critic_dir: Path, out: Path) -> str:
+    """``message`` with the temporary folder's paths replaced by the folders the user named."""
+    for inside, outside in (
+        (tmp / modeling.BASE_DIR, base_dir),
+        (tmp / modeling.CRITIC_DIR, critic_dir),
+        (tmp, out),
+    ):
+        message = message.replace(str(inside), str(outside))
+    return message
 
 
 def _card(config, out: Path) -> str:
