@@ -188,3 +188,61 @@ def test_make_dataset_and_inspect_cli(tmp_path, capsys):
     assert "observation.environment_state  (1,) float32" in text and f"({r.num_frames}, 2) float32" in text
     assert main(["inspect", "--dataset", str(out), "--json"]) == 0
     assert '"frames": ' + str(r.num_frames) in capsys.readouterr().out
+
+
+def test_a_one_dimensional_synthetic_dataset_is_read_by_lerobot(tmp_path):
+    """`make-dataset --dim 1`: features of shape [1] are plain value columns, as LeRobot writes them
+    (a fixed_size_list[1] column made LeRobot's reader fail to cast it)."""
+    pytest.importorskip("lerobot")
+    out = tmp_path / "one"
+    assert main(["make-dataset", "--output", str(out), "--episodes", "3", "--dim", "1", "--max-steps", "8"]) == 0
+    ours = load_rollouts(out, embedding_key="observation.environment_state")
+    assert ours.action.shape == (ours.num_frames, 1) and ours.embedding.shape == (ours.num_frames, 1)
+    theirs = _lerobot_reader(out)
+    assert len(theirs) == ours.num_frames
+    for row in (0, ours.num_frames - 1):
+        item = theirs[row]
+        np.testing.assert_array_equal(item["action"].numpy().reshape(-1), ours.action[row])
+        np.testing.assert_array_equal(item["observation.state"].numpy(), ours.state[row])
+        goal = item["observation.environment_state"].numpy().reshape(-1)
+        np.testing.assert_array_equal(goal, ours.embedding[row])
+
+
+def test_inspect_into_a_closed_pipe_prints_no_error(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "rollouts"
+    assert main(["make-dataset", "--output", str(out), "--episodes", "3", "--max-steps", "8"]) == 0
+    code = f"import sys; from deas_vla.cli import main; sys.exit(main(['inspect', '--dataset', {str(out)!r}]))"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stdout.close()  # `| head` that has read its lines: every write of inspect's hits a closed pipe
+    err = proc.stderr.read().decode()
+    proc.wait(timeout=120)
+    assert err == "" and proc.returncode in (0, 141), (proc.returncode, err)
+
+
+def test_video_datasets_open_with_a_decoder_that_loads_here_without_lerobots_fallback_noise(tmp_path, caplog):
+    """Without FFmpeg's shared libraries torchcodec cannot load, and LeRobot's default decoder choice
+    logs its ~90-line loading traceback for every dataset opened; video_backend() decides once, quietly."""
+    pytest.importorskip("lerobot")
+    import importlib
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from deas_vla.data.lerobot import video_backend
+    from tests.test_embeddings import episode_frames, write_camera_dataset
+
+    try:
+        importlib.import_module("torchcodec")
+        loads = True
+    except (ImportError, OSError, RuntimeError):
+        loads = False
+    assert video_backend() == ("torchcodec" if loads else "pyav")
+    root = write_camera_dataset(tmp_path / "video", episode_frames([3, 4]))
+    caplog.clear()
+    with caplog.at_level("WARNING"):
+        ds = LeRobotDataset("deas/any", root=root, video_backend=video_backend())
+        item = ds[2]
+    assert not [r for r in caplog.records if r.levelname == "WARNING"], caplog.text[:500]
+    assert any(k.startswith("observation.images") and v.ndim == 3 for k, v in item.items())

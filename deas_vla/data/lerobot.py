@@ -38,6 +38,32 @@ from deas_vla.errors import DeasError
 if TYPE_CHECKING:
     from deas_vla.data.keys import KeySpec
 
+_VIDEO_BACKEND: list[str] = []
+
+
+def video_backend() -> str:
+    """The video decoder to give ``LeRobotDataset(video_backend=...)``: ``"torchcodec"`` when it loads
+    on this machine, else ``"pyav"``, decided once per process.
+
+    torchcodec's wheel needs FFmpeg's shared libraries; without them LeRobot's own default
+    (``video_backend=None``) logs about 90 lines with tracebacks for every dataset it opens, which
+    reads as a crash, before falling back to pyav itself.
+    """
+    if not _VIDEO_BACKEND:
+        import importlib.util
+
+        backend = "pyav"
+        if importlib.util.find_spec("torchcodec") is not None:
+            try:
+                import torchcodec  # noqa: F401
+
+                backend = "torchcodec"
+            except (ImportError, OSError, RuntimeError):  # "Could not load libtorchcodec": no FFmpeg libraries
+                pass
+        _VIDEO_BACKEND.append(backend)
+    return _VIDEO_BACKEND[0]
+
+
 _MATRIX_ROLES = ("action", "state", "embedding")
 _SCALAR_ROLES = ("reward", "success", "done")
 _MODALITY_DEFAULT_COLUMN = {"state": "observation.state", "action": "action"}

@@ -272,13 +272,14 @@ def _hf_feature(spec: dict) -> dict:
 def _write_data(pa, pq, path: Path, columns: dict, features: dict, starts, lengths) -> None:
     arrays = {}
     for key, values in columns.items():
-        if values.ndim == 2:
+        # a feature of shape [1] is a plain value column, as LeRobot's own writer stores it (_hf_feature)
+        if values.ndim == 2 and values.shape[1] > 1:
             flat = pa.array(values.reshape(-1))
             arrays[key] = pa.FixedSizeListArray.from_arrays(
                 flat, type=pa.list_(pa.field("element", flat.type), values.shape[1])
             )
         else:
-            arrays[key] = pa.array(values)
+            arrays[key] = pa.array(values.reshape(len(values)))
     table = pa.table(arrays)
     hf = {"info": {"features": {key: _hf_feature(spec) for key, spec in features.items()}}}
     table = table.replace_schema_metadata({"huggingface": json.dumps(hf)})

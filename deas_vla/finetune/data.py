@@ -40,6 +40,8 @@ def open_metas(cfg: FinetuneConfig) -> list[Any]:
 
 def open_datasets(cfg: FinetuneConfig, metas: list[Any], policy_cfg: Any) -> list[Any]:
     """Every ``cfg.dataset`` as a ``LeRobotDataset`` with the policy's ``delta_timestamps``, as lerobot-train."""
+    from deas_vla.data.lerobot import video_backend
+
     lerobot_dataset = require("lerobot.datasets.lerobot_dataset", "lerobot", "deas-vla finetune")
     ds_factory = require("lerobot.datasets.factory", "lerobot", "deas-vla finetune")
     out = []
@@ -48,7 +50,9 @@ def open_datasets(cfg: FinetuneConfig, metas: list[Any], policy_cfg: Any) -> lis
         try:
             delta = ds_factory.resolve_delta_timestamps(policy_cfg, meta)
             out.append(
-                lerobot_dataset.LeRobotDataset(f"local/{root.name}", root=root, delta_timestamps=delta)
+                lerobot_dataset.LeRobotDataset(
+                    f"local/{root.name}", root=root, delta_timestamps=delta, video_backend=video_backend()
+                )
             )
         except _unreadable() as exc:
             raise DeasError(f"--dataset {d}: LeRobot cannot open it ({_reason(exc, root)})") from exc
