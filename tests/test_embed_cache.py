@@ -670,3 +670,17 @@ def test_a_file_size_limit_while_writing_a_shard_is_one_error_and_resume_finishe
     assert main([*argv, "--resume"]) == 0
     emb, _ = load_embedding_cache(out, load_rollouts(root))
     assert emb.shape == (frames, 6)
+
+
+def test_an_encoder_path_that_is_a_symlink_loop_is_not_tried_as_a_hub_id(video_dataset, tmp_path, capsys) -> None:  # noqa: F811
+    root, _ = video_dataset
+    (tmp_path / "a").symlink_to(tmp_path / "b")
+    (tmp_path / "b").symlink_to(tmp_path / "a")
+    argv = ["embed", "--dataset", str(root), "--encoder", str(tmp_path / "a"), "--output", str(tmp_path / "c")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [
+        f"error: --encoder {tmp_path / 'a'}: cannot be followed (Too many levels of symbolic links); pass a "
+        "model folder or a Hugging Face hub id"
+    ]
+    assert not (tmp_path / "c").exists()

@@ -601,3 +601,10 @@ def test_a_guided_config_cut_short_is_one_error_naming_the_file(built, tmp_path)
     with pytest.raises(DeasError, match=r"guided/config.json: not readable JSON \(") as info:
         _load(guided)
     assert "\n" not in str(info.value)
+
+
+def test_a_guided_path_that_is_a_symlink_loop_is_not_tried_as_a_hub_repo(tmp_path):
+    (tmp_path / "a").symlink_to(tmp_path / "b")
+    (tmp_path / "b").symlink_to(tmp_path / "a")
+    with pytest.raises(DeasError, match=r"a: cannot be followed \(Too many levels of symbolic links\)"):
+        _load(tmp_path / "a")

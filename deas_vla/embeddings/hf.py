@@ -25,6 +25,7 @@ import dataclasses
 import hashlib
 import inspect
 import json
+import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -272,6 +273,13 @@ def _load(model: str, revision: str | None, local_files_only: bool, dtype: torch
 
     folder = Path(model).expanduser()
     is_dir = folder.is_dir()
+    if not is_dir and os.path.lexists(folder):  # a local path, never a hub id to retry for
+        try:
+            folder.stat()
+            why = "is a file, not a model folder"
+        except OSError as exc:
+            why = f"cannot be followed ({exc.strerror})"
+        raise DeasError(f"--encoder {model}: {why}; pass a model folder or a Hugging Face hub id")
     if is_dir and not any(folder.glob("*.safetensors")):
         pickled = sorted(p.name for p in folder.glob("*.bin"))
         if pickled:

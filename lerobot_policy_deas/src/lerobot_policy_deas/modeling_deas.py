@@ -294,6 +294,13 @@ class DeasPolicy(PreTrainedPolicy):
         """Load a guided folder (or a hub repo holding one): its config, base policy and critic."""
         del strict, resume_download
         root = Path(str(pretrained_name_or_path)).expanduser()
+        if not root.is_dir() and os.path.lexists(root):  # a local path, never a hub id to retry for
+            try:
+                root.stat()
+                why = "is a file, not a guided folder"
+            except OSError as exc:
+                why = f"cannot be followed ({exc.strerror})"
+            raise DeasError(f"{root}: {why} (a guided folder is written by `deas-vla guided`)")
         if not root.is_dir():
             from huggingface_hub import snapshot_download
 
