@@ -227,6 +227,32 @@ def _batch_size(batch: dict[str, Any]) -> int:
 MODE = "advantage-conditioned"
 
 
+def check_config(cfg: Any) -> None:
+    """A fine-tune's conditioning settings, refused before anything is written: a ``--policy`` already
+    trained with advantage conditioning (any mode); for ``--mode advantage-conditioned``, scores to
+    label by and a positive fraction in (0, 1)."""
+    if cfg.policy is not None and read_condition(cfg.policy) is not None:
+        raise DeasError(
+            f"--policy {cfg.policy}: already trained with advantage conditioning (its preprocessor adds the "
+            "label); fine-tune the policy it was made from instead"
+        )
+    if cfg.mode != MODE:
+        return
+    if cfg.positive_fraction is not None:
+        check_positive_fraction(cfg.positive_fraction)
+    if not cfg.scores:
+        raise DeasError(
+            f"--mode {MODE} needs --scores (the advantages that label the frames; `deas-vla score`)"
+        )
+
+
+def sampling_config(cfg: Any) -> Any:
+    """The config whose weights draw the frames: ``bc`` (every frame) for ``--mode advantage-conditioned``."""
+    import dataclasses
+
+    return dataclasses.replace(cfg, mode="bc") if cfg.mode == MODE else cfg
+
+
 @dataclass
 class ConditionedPolicy:
     """What ``deas-vla finetune --mode advantage-conditioned`` trains: the policy (widened for the
@@ -275,15 +301,8 @@ def condition_policy(
     fraction = check_positive_fraction(
         DEFAULT_POSITIVE_FRACTION if cfg.positive_fraction is None else cfg.positive_fraction
     )
-    if not cfg.scores:
-        raise DeasError(
-            f"--mode {MODE} needs --scores (the advantages that label the frames; `deas-vla score`)"
-        )
+    check_config(cfg)
     where = cfg.policy or cfg.policy_config
-    if cfg.policy is not None and read_condition(cfg.policy) is not None:
-        raise DeasError(
-            f"--policy {cfg.policy}: already trained with advantage conditioning; fine-tune it with another --mode"
-        )
     route = find_route(pre, policy.config, str(where))
     positive = (
         frame_weights(

@@ -189,3 +189,150 @@ def test_a_policy_with_neither_task_text_nor_state_is_refused():
     del cfg.input_features["observation.state"]
     with pytest.raises(DeasError, match="neither a task text"):
         find_route(pre, cfg, "ckpt/")
+
+
+# ---- through `deas-vla finetune` ---------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def ft_data(tmp_path_factory):
+    from deas_vla.finetune import FinetuneConfig, finetune
+    from tests.test_finetune import policy_config, write_dataset, write_scores
+
+    tmp = tmp_path_factory.mktemp("conditioned")
+    rollouts = write_dataset(tmp / "rollouts", [12, 14, 9, 16], [True, False, True, False], 0)
+    experts = write_dataset(tmp / "experts", [10, 12], [True, True], 1)
+    adv = np.random.default_rng(3).normal(size=12 + 14 + 9 + 16)
+    scores = write_scores(rollouts, tmp / "scores", adv)
+    base = finetune(
+        FinetuneConfig(
+            dataset=[str(experts)],
+            policy_config=str(policy_config(tmp / "cfg", "diffusion")),
+            mode="bc",
+            steps=2,
+            batch_size=8,
+            progress=False,
+            device="cpu",
+            output=str(tmp / "base"),
+        )
+    )
+    return {"tmp": tmp, "rollouts": rollouts, "experts": experts, "scores": scores, "adv": adv, "base": base}
+
+
+def _conditioned_cfg(d, out, **kw):
+    from deas_vla.finetune import FinetuneConfig
+
+    base = dict(
+        dataset=[str(d["experts"]), str(d["rollouts"])],
+        scores=[str(d["scores"])],
+        policy=str(d["base"]),
+        mode="advantage-conditioned",
+        positive_fraction=0.25,
+        steps=3,
+        batch_size=8,
+        progress=False,
+        log_every=1,
+        device="cpu",
+        output=str(out),
+    )
+    return FinetuneConfig(**{**base, **kw})
+
+
+def test_finetune_advantage_conditioned_trains_on_all_frames_and_conditions_at_inference(ft_data):
+    import json
+
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from deas_vla.conditioning import LABEL_KEY, read_condition
+    from deas_vla.finetune import finetune
+
+    out = finetune(_conditioned_cfg(ft_data, ft_data["tmp"] / "cond"))
+    assert read_condition(out) == {"route": "state", "inference_label": "positive"}
+    notes = json.loads((out / "weights.json").read_text())
+    cond = next(n["conditioning"] for n in notes["datasets"] if "conditioning" in n)
+    # drawn frames (not the last 3 of an episode: the tiny config's drop_n_last_frames): the experts,
+    # positive, and the rollouts, positive where A is in the top 25% of the rollouts' advantages
+    from deas_vla.weights import advantage_positive
+
+    def drawn(lengths):
+        return np.concatenate([np.arange(n) < n - 3 for n in lengths])
+
+    roll = advantage_positive(ft_data["adv"], 0.25)[drawn([12, 14, 9, 16])]
+    n_exp = int(drawn([10, 12]).sum())
+    assert cond["route"] == "state" and cond["positive_fraction"] == 0.25
+    assert notes["stats"]["zero_fraction"] == 0.0 and notes["stats"]["drawn_frames"] == n_exp + len(roll)
+    assert cond["positive_share"] == pytest.approx((n_exp + roll.sum()) / (n_exp + len(roll)))
+    policy = DiffusionPolicy.from_pretrained(str(out)).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(out))
+    assert policy.config.input_features["observation.state"].shape == (4,)
+    obs = {"observation.state": torch.randn(2, 3), "observation.environment_state": torch.randn(2, 5)}
+    policy.reset()
+    torch.manual_seed(0)
+    inferred = policy.select_action(pre(dict(obs)))  # the dataset's 3-dim state: the step adds +1
+    policy.reset()
+    torch.manual_seed(0)
+    positive = policy.select_action(pre({**obs, LABEL_KEY: torch.ones(2)}))
+    assert inferred.shape == (2, 2) and torch.equal(inferred, positive)
+
+
+def test_advantage_conditioned_bad_input_is_one_error_line_and_writes_nothing(ft_data, capsys):
+    from deas_vla.cli import main
+
+    def error(argv: list[str]) -> str:
+        capsys.readouterr()
+        assert main(argv) != 0
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("error: "), err
+        return err[0]
+
+    common = [
+        "finetune",
+        "--policy",
+        str(ft_data["base"]),
+        "--dataset",
+        str(ft_data["rollouts"]),
+        "--steps",
+        "1",
+    ]
+    for fraction in ("1.0", "0", "1.5"):
+        out = ft_data["tmp"] / f"bad_{fraction}"
+        line = error(
+            [
+                *common,
+                "--scores",
+                str(ft_data["scores"]),
+                "--mode",
+                "advantage-conditioned",
+                "--positive-fraction",
+                fraction,
+                "--output",
+                str(out),
+            ]
+        )
+        assert "(0, 1)" in line and not out.exists()
+    out = ft_data["tmp"] / "bad_noscores"
+    assert "needs --scores" in error([*common, "--mode", "advantage-conditioned", "--output", str(out)])
+    assert not out.exists()
+    # a policy already conditioned is not conditioned twice
+    from deas_vla.finetune import finetune
+
+    first = finetune(_conditioned_cfg(ft_data, ft_data["tmp"] / "cond_once", steps=1))
+    out = ft_data["tmp"] / "cond_twice"
+    line = error(
+        [
+            "finetune",
+            "--policy",
+            str(first),
+            "--dataset",
+            str(ft_data["rollouts"]),
+            "--scores",
+            str(ft_data["scores"]),
+            "--mode",
+            "advantage-conditioned",
+            "--steps",
+            "1",
+            "--output",
+            str(out),
+        ]
+    )
+    assert "already trained with advantage conditioning" in line
+    assert not (out / "model.safetensors").exists() and not (out / "checkpoints").exists()

@@ -10,6 +10,10 @@ from deas_vla.config import option
 from deas_vla.errors import DeasError
 from deas_vla.weights import MODES
 
+#: modes that change what the policy takes, not only how its frames are weighted (:mod:`deas_vla.conditioning`)
+INPUT_MODES = ("advantage-conditioned",)
+FINETUNE_MODES = (*MODES, *INPUT_MODES)
+
 WEIGHTINGS = ("sample", "loss")
 DEVICES = ("cpu", "cuda")
 CONFIG_FILE = "finetune_config.json"
@@ -43,7 +47,11 @@ class FinetuneConfig:
     )
     scores: list[str] = option([], help="scores folder from `deas-vla score` (repeatable), one per dataset")
     critic: str | None = option(None, help="refuse scores that this critic folder did not write")
-    mode: str = option("awr", help="weights of scored frames", choices=MODES)
+    mode: str = option(
+        "awr",
+        help="weights of scored frames, or advantage-conditioned (every frame, its advantage label as an input)",
+        choices=FINETUNE_MODES,
+    )
     expert_weight: float = option(1.0, help="weight of every frame of a dataset without scores")
     weighting: str = option(
         "sample", help="weights act by sampling frames, or in the loss (reduction='none')", choices=WEIGHTINGS
@@ -53,7 +61,9 @@ class FinetuneConfig:
     )
     max_weight: float | None = option(None, help="recompute AWR weights with this cap (default: the scores')")
     positive_fraction: float | None = option(
-        None, help="recompute advantage-filtered weights with this fraction in (0, 1] (default: the scores')"
+        None,
+        help="recompute advantage-filtered weights with this fraction in (0, 1] (default: the scores'); "
+        "advantage-conditioned: the share of scored frames labelled positive, in (0, 1) (default 0.3)",
     )
     steps: int = option(2000, help="gradient steps")
     batch_size: int = option(32, help="batch size per process")
@@ -92,12 +102,15 @@ class FinetuneConfig:
             raise DeasError(f"--beta must be > 0, got {self.beta}")
         if self.max_weight is not None and not self.max_weight > 0:
             raise DeasError(f"--max-weight must be > 0, got {self.max_weight}")
+        from deas_vla.conditioning import check_config
+
+        check_config(self)  # (before the (0, 1] check: advantage-conditioned labels need (0, 1))
         if self.positive_fraction is not None and not 0 < self.positive_fraction <= 1:
             raise DeasError(f"--positive-fraction must be in (0, 1], got {self.positive_fraction}")
         if self.expert_weight < 0:
             raise DeasError(f"--expert-weight must be >= 0, got {self.expert_weight}")
-        if self.mode not in MODES:
-            raise DeasError(f"--mode must be one of {list(MODES)}, got {self.mode!r}")
+        if self.mode not in FINETUNE_MODES:
+            raise DeasError(f"--mode must be one of {list(FINETUNE_MODES)}, got {self.mode!r}")
         if self.weighting not in WEIGHTINGS:
             raise DeasError(f"--weighting must be one of {list(WEIGHTINGS)}, got {self.weighting!r}")
         for flag, value, low in (

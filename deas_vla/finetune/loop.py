@@ -22,6 +22,7 @@ from deas_vla.checkpoint import (
     optimizer_from_tensors,
     optimizer_to_tensors,
 )
+from deas_vla.conditioning import condition_policy, sampling_config
 from deas_vla.config import to_dict
 from deas_vla.errors import DeasError
 from deas_vla.finetune.config import CONFIG_FILE, PATH_FIELDS, RESUMABLE_CHANGES, WEIGHTS_FILE, FinetuneConfig
@@ -185,7 +186,12 @@ def _finetune(cfg: FinetuneConfig, run: RunFolder, accelerator: Any) -> None:
             f"--weighting loss: the {policy.config.type!r} policy's forward takes no reduction='none' "
             "(only pi0, pi05, smolvla do in LeRobot 0.6); use --weighting sample"
         )
-    fw = frame_weights(cfg, datasets, int(getattr(policy.config, "drop_n_last_frames", 0) or 0))
+    drop_last = int(getattr(policy.config, "drop_n_last_frames", 0) or 0)
+    fw = frame_weights(sampling_config(cfg), datasets, drop_last)
+    cond = condition_policy(cfg, policy, pre, datasets, drop_last)  # None unless --mode advantage-conditioned
+    if cond is not None:
+        policy, pre = cond.policy, cond.pre
+        fw.notes.append({"conditioning": cond.stats(fw.drawable)})
     log(_describe(cfg, fw, len(datasets)))
     optimizer, scheduler, grad_clip = build_optimizer(policy, cfg)
 
@@ -211,6 +217,8 @@ def _finetune(cfg: FinetuneConfig, run: RunFolder, accelerator: Any) -> None:
     window = _Window()
     policy.train()
     for rows, batch in loader:
+        if cond is not None:
+            batch = cond.label(batch, rows)
         batch = to_policy_batch(batch, camera_keys, pre)
         loss_weights = fw.loss[rows].to(device) if cfg.weighting == "loss" else None
         loss, grad_norm = update_step(
