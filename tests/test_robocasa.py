@@ -401,6 +401,9 @@ def test_switch_thresholds_come_from_the_datas_range(tmp_path) -> None:
         rc_views.lerobot_view(mod, "m.json", (ones, high, "stats"))
     with pytest.raises(DeasError, match="has 4 action dims"):
         rc_views.lerobot_view(mod, "m.json", (low[:4], high[:4], "stats"))
+    for bad in ([1], [1, 0], "ab"):
+        with pytest.raises(DeasError, match=r"'gripper_close' has range .*, expected \[low, high\]"):
+            rc_views.switch_threshold("gripper_close", 11, bad, None, "m.json")
     # the policy's own saved postprocessor (its training data's statistics) comes first
     step = UnnormalizerProcessorStep(
         features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(12,))},

@@ -302,7 +302,10 @@ def switch_threshold(
     ``range``, so assuming ``(0, 1)`` would turn every output in ``(0, 0.5)`` into ``-1``.
     """
     if declared:
-        lo, hi = float(declared[0]), float(declared[1])
+        try:
+            lo, hi = (float(v) for v in declared)
+        except (TypeError, ValueError) as exc:
+            raise DeasError(f"{where}: action part {name!r} has range {declared!r}, expected [low, high]") from exc
         if not lo < hi:
             raise DeasError(f"{where}: action part {name!r} has range {list(declared)}, expected [low, high]")
         return (lo + hi) / 2, "modality.json range"
