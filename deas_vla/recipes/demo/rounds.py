@@ -1,7 +1,7 @@
 """``deas-vla demo --rounds K``: rounds of collect -> critic -> fine-tune -> evaluate.
 
-Round 1 is the demo itself. Its best 1x-cost policy (among the evaluated ``base``,
-``filtered-bc``, ``bc-all``, ``awr``) is chosen by success on **dev** seeds (never on the
+Round 1 is the demo itself. Its best 1x-cost policy (among the evaluated ``base`` and fine-tunes:
+``filtered-bc``, ``bc-all``, ``awr``, ...) is chosen by success on **dev** seeds (never on the
 evaluation seeds), and evaluated alone and guided by the round's DEAS critic. Round ``k >= 2``, in
 ``<run>/round_<k>/``:
 
@@ -35,8 +35,15 @@ import numpy as np
 
 from deas_vla.recipes.stats import MethodResult
 
-ONE_X = ("base", "filtered-bc", "bc-all", "awr")
 ROUND_METHODS = ("finetuned", "finetuned-deas")
+
+
+def one_x_methods() -> list[str]:
+    """The methods that run a policy alone (1x cost: ``base`` and every fine-tune), in table order,
+    the candidates for round 1's policy."""
+    from deas_vla.recipes.methods import METHODS
+
+    return [m.name for m in METHODS.values() if m.selection == "none" and m.name not in ROUND_METHODS]
 
 
 def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[MethodResult], bool]:
@@ -63,7 +70,7 @@ def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
     from deas_vla.recipes.demo.workbench import bench_spec
     from deas_vla.recipes.robosuite_env import seeds
 
-    names = [n for n in ONE_X if n in cfg.methods]
+    names = [n for n in one_x_methods() if n in cfg.methods]
     t0 = time.perf_counter()
     dev = seeds("dev", cfg.eval_episodes, cfg.task)
     results, reused = _evaluate(cfg, bench_spec(cfg, tuple(names), trace=False), dev)
