@@ -20,7 +20,7 @@ from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
 
 from deas_vla.config import from_dict, to_dict
-from deas_vla.errors import DeasError
+from deas_vla.errors import DeasError, require_device
 from deas_vla.hlgauss import HLGauss
 
 CONFIG_NAME = "config.json"
@@ -302,6 +302,7 @@ class Critic(
         Every failure (missing or unreadable files, a config of wrong types, weights that do not match
         the config or are not finite) is one DeasError naming the file.
         """
+        require_device(device, "device")
         where = Path(pretrained_model_name_or_path)
         if where.exists() and not where.is_dir():
             raise DeasError(

@@ -29,3 +29,18 @@ def require(module: str, extra: str, what: str) -> object:
             f"{what} needs `{module}`, which is not installed ({exc}). "
             f"Install it with: pip install 'deas-vla[{extra}]'"
         ) from exc
+
+
+def require_device(device: object, flag: str) -> None:
+    """Refuse a CUDA device when torch sees no CUDA GPU, naming ``flag`` (``--device`` or a keyword).
+
+    Without this the first tensor moved there fails deep inside a loader with a message that names
+    the file being read, not the device.
+    """
+    import torch
+
+    dev = torch.device(device) if not isinstance(device, torch.device) else device
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise DeasError(
+            f"{flag} {device}: torch sees no CUDA GPU here (torch.cuda.is_available() is False); use cpu"
+        )

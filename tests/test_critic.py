@@ -115,3 +115,12 @@ def test_unexpected_tensors_in_the_weights_file_are_named(tmp_path):
     save_file(state, str(tmp_path / "model.safetensors"))
     with pytest.raises(DeasError, match=r"unexpected \['stray.weight'\]"):
         Critic.from_pretrained(tmp_path)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the refusal on a machine without a GPU")
+def test_cuda_without_a_gpu_is_named_as_the_device_not_as_a_damaged_file(tmp_path):
+    _critic().save_pretrained(tmp_path)
+    with pytest.raises(DeasError, match="device cuda: torch sees no CUDA GPU") as info:
+        Critic.from_pretrained(tmp_path, device="cuda")
+    assert "safetensors" not in str(info.value)
+    assert Critic.from_pretrained(tmp_path, device="cpu").config.horizon == 4

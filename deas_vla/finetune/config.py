@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 
 from deas_vla.config import option
-from deas_vla.errors import DeasError
+from deas_vla.errors import DeasError, require_device
 from deas_vla.weights import MODES
 
 #: modes that change what the policy takes, not only how its frames are weighted (:mod:`deas_vla.conditioning`)
@@ -127,11 +127,5 @@ class FinetuneConfig:
             raise DeasError(f"--lr must be in (0, 1], got {self.lr}")
         if self.device is not None and self.device not in DEVICES:
             raise DeasError(f"--device must be one of {list(DEVICES)}, got {self.device!r}")
-        if self.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise DeasError(
-                    "--device cuda: torch sees no CUDA GPU here (torch.cuda.is_available() is False); "
-                    "use --device cpu"
-                )
+        if self.device is not None:
+            require_device(self.device, "--device")
