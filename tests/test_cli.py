@@ -60,7 +60,7 @@ def test_real_type_hints_drive_parsing(monkeypatch, tmp_path) -> None:
     def run(cfg):
         return 0
 
-    monkeypatch.setattr(cli, "commands", lambda: [Command("example", _Example, run, help="x")])
+    monkeypatch.setattr(cli, "commands", lambda name=None: [Command("example", _Example, run, help="x")])
     argv = [
         "example",
         "--name",
@@ -94,7 +94,8 @@ def test_each_command_config_round_trips(cmd, tmp_path) -> None:
     required = [f for f in dataclasses.fields(cmd.config) if f.metadata.get("required")]
     argv = [*cmd.name.split()]
     for f in required:
-        argv += [f.metadata.get("flag") or "--" + f.name.replace("_", "-"), str(tmp_path / f.name)]
+        value = f.metadata["choices"][0] if "choices" in f.metadata else str(tmp_path / f.name)
+        argv += [f.metadata.get("flag") or "--" + f.name.replace("_", "-"), str(value)]
     try:
         got, cfg = parse(argv)
     except DeasError:  # a config whose __post_init__ checks the paths themselves

@@ -83,6 +83,15 @@ def _cases(tmp: Path, data: Path) -> dict[str, list[str]]:
             "o",
         ],
         "unknown demo method": ["demo", "--methods", "nope", "--output", str(tmp / "d")],
+        "guided without a policy folder": [
+            "guided",
+            "--policy",
+            str(tmp / "no-policy"),
+            "--critic",
+            str(tmp / "no-critic"),
+            "--output",
+            str(tmp / "g"),
+        ],
     }
 
 
@@ -96,6 +105,7 @@ IDS = [
     "policy without config",
     "unknown robocasa task",
     "unknown demo method",
+    "guided without a policy folder",
 ]
 
 
@@ -110,3 +120,14 @@ def test_error_is_one_line_without_traceback(case: str, tmp_path: Path, dataset:
     assert "Traceback" not in proc.stderr, proc.stderr
     errors = [line for line in lines if line.startswith("error: ")]
     assert len(errors) == 1, proc.stderr
+
+
+def test_a_local_ray_address_is_named_as_given() -> None:
+    """Ray resolves 127.0.0.1 to this node's IP; the error names the address the user gave first."""
+    pytest.importorskip("ray")
+    from deas_vla.errors import DeasError
+    from deas_vla.recipes.parallel import _check_address
+
+    with pytest.raises(DeasError) as info:
+        _check_address("127.0.0.1:1")
+    assert str(info.value).startswith("--ray-address 127.0.0.1:1: no Ray cluster answers at 127.0.0.1:1")

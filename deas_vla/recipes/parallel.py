@@ -213,8 +213,11 @@ def _check_address(address: str) -> None:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=5):
             pass
     except OSError as exc:
+        # Ray turns 127.0.0.1 / localhost into this node's IP: name what the user gave, then that
+        shown = target if address == "auto" else address
+        resolved = "" if address.endswith(target) or target == shown else f" (which Ray resolves to {target})"
         raise DeasError(
-            f"--ray-address {address}: no Ray cluster answers at {host}:{port} ({exc.strerror or exc}); "
+            f"--ray-address {address}: no Ray cluster answers at {shown}{resolved} ({exc.strerror or exc}); "
             "start one with `ray start --head`, or leave --ray-address out to start a local Ray instance"
         ) from None
 
