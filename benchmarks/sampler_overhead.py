@@ -4,7 +4,10 @@
    10 rows) against one LeRobot ``predict_action_chunk`` call, both with their pre/post processors.
 2. SmolVLA: best-of-10 with the shared prefix (the VLM once, its KV cache repeated for 10 denoising
    runs in one batch) and by naive batch repetition, against one ``predict_action_chunk`` call.
-3. The critic's scoring time for 10 chunks (2 Q heads x 4 x 512, H = 16, A = 7) on CPU.
+3. GR00T N1.7 through LeRobot's ``lerobot.policies.groot`` (``--policy groot``): best-of-10 with the
+   shared prefix (Qwen3-VL backbone + ``_encode_features`` once, the DiT action head on 10 repeated
+   feature rows) and by naive repetition of the observation, against one ``predict_action_chunk``.
+4. The critic's scoring time for 10 chunks (2 Q heads x 4 x 512, H = 16, A = 7) on CPU.
 
 The SmolVLA measured is SmolVLA's own architecture at SmolVLM2-500M's sizes with random weights
 (``load_vlm_weights=False`` on a local config folder: text 960 wide, 15 heads / 5 KV heads,
@@ -15,7 +18,12 @@ is therefore SmolVLA's by construction; the script prints both counts. ``--smolv
 halves every width (same ratio, ~4x less compute) for a quicker run. Weights are random: timings do
 not depend on their values.
 
-Run: ``python benchmarks/sampler_overhead.py [--device cuda] [--repeats 3]``.
+The GR00T measured has N1.7's layer counts (16 Qwen3-VL text layers as ``select_layer`` keeps,
+24 vision layers, 256 px camera -> 64 image tokens, 4 ``vl_self_attention`` layers, a 32-layer DiT,
+40-step chunk, 4 Euler steps, 132-dim state / action padding) at ``--groot-scale`` times its widths
+(1.0: Cosmos-Reason2-2B's 2048-wide text, 1024-wide vision, the DiT's 32 x 48 heads).
+
+Run: ``python benchmarks/sampler_overhead.py [--device cuda] [--repeats 3] [--policy groot]``.
 """
 
 from __future__ import annotations
@@ -30,11 +38,10 @@ from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-
-from _tiny_models import dataset_stats, lerobot_obs, write_tiny_smolvlm  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from deas_vla import Critic, CriticConfig  # noqa: E402
+from tests.fixtures.tiny_models import dataset_stats, lerobot_obs, write_tiny_smolvlm  # noqa: E402
 
 
 def timed(fn: Callable[[], object], repeats: int, device: str) -> float:
@@ -164,6 +171,94 @@ def bench_smolvla(device: str, repeats: int, scale: float) -> None:
     print(f"  best-of-10 naive      {tn * 1e3:9.1f} ms   ratio {tn / t1:5.2f}x one call")
 
 
+def bench_groot(device: str, repeats: int, scale: float) -> None:
+    """LeRobot's GR00T defaults: bf16 autocast on CUDA (``use_bf16``), float32 on CPU."""
+    from deas_vla.adapters.lerobot_groot import GrootAdapter
+    from tests.fixtures.tiny_groot import groot_obs, make_groot, write_tiny_groot_base, write_tiny_qwen3_vl
+
+    def w(x: int, multiple: int) -> int:
+        return max(multiple, int(round(x * scale / multiple)) * multiple)
+
+    bf16 = device.startswith("cuda")
+    root = Path(tempfile.mkdtemp(prefix="groot_bench_"))
+    hidden = w(2048, 16 * 8)  # 16 heads, head dim a multiple of 8 (mrope sections)
+    qwen = write_tiny_qwen3_vl(
+        root / "qwen3_vl",
+        hidden=hidden,
+        layers=16,
+        heads=16,
+        kv_heads=8,
+        intermediate=w(6144, 64),
+        vision_hidden=w(1024, 16 * 4),
+        vision_depth=24,
+        vision_heads=16,
+        vision_intermediate=w(4096, 64),
+        deepstack=(5, 11, 17),
+        patch=16,
+        image_size=256,
+    )
+    head_dim = w(48, 2)
+    base = write_tiny_groot_base(
+        root / "base",
+        qwen,
+        state_dim=132,
+        action_dim=132,
+        action_horizon=40,
+        image_size=256,
+        hidden_size=w(1024, 32),
+        input_embedding_dim=32 * head_dim,
+        max_seq_len=1024,
+        max_num_embodiments=32,
+        num_inference_timesteps=4,
+        diffusion_model_cfg={
+            "positional_embeddings": None,
+            "num_layers": 32,
+            "num_attention_heads": 32,
+            "attention_head_dim": head_dim,
+            "norm_type": "ada_norm",
+            "dropout": 0.2,
+            "final_dropout": True,
+            "output_dim": w(1024, 32),
+            "interleave_self_attention": True,
+        },
+        vl_self_attention_cfg={
+            "positional_embeddings": None,
+            "num_layers": 4,
+            "num_attention_heads": 32,
+            "attention_head_dim": hidden // 32,
+            "dropout": 0.2,
+            "final_dropout": True,
+        },
+    )
+    policy, pre, post = make_groot(
+        base, qwen, state_dim=8, action_dim=7, chunk_size=40, image_size=256, device=device, use_bf16=bf16
+    )
+    policy.to(device)
+    model = policy._groot_model
+    backbone = params(model.backbone)
+    head = params(model.action_head) - params(model.action_head.vlln) - params(model.action_head.vl_self_attention)
+    obs = groot_obs(1, state_dim=8, image_size=256)
+    shared = GrootAdapter(policy, preprocessor=pre, postprocessor=post)
+    naive = GrootAdapter(policy, shared_prefix=False, preprocessor=pre, postprocessor=post)
+    tokens = int(pre(dict(obs))["input_ids"].shape[1])
+
+    def one_call() -> None:
+        post(policy.predict_action_chunk(pre(dict(obs))))
+
+    t1 = timed(one_call, repeats, device)
+    ts = timed(lambda: shared.sample_chunks(obs, 10), repeats, device)
+    tn = timed(lambda: naive.sample_chunks(obs, 10), repeats, device)
+    print(
+        f"GR00T N1.7 (LeRobot groot) at {scale:g}x its widths, {'bf16 autocast' if bf16 else 'float32'} "
+        f"({tokens} backbone tokens, chunk "
+        f"{shared.chunk_size}, {model.config.num_inference_timesteps} steps): backbone {backbone:.0f}M vs "
+        f"action head {head:.0f}M params (+ vlln / vl_self_attention {params(model.action_head) - head:.0f}M)"
+    )
+    print(f"  one call              {t1 * 1e3:9.1f} ms")
+    print(f"  best-of-10 shared     {ts * 1e3:9.1f} ms   ratio {ts / t1:5.2f}x one call")
+    print(f"  best-of-10 naive      {tn * 1e3:9.1f} ms   ratio {tn / t1:5.2f}x one call")
+
+
 def bench_critic(repeats: int) -> None:
     cfg = CriticConfig(
         embedding_dim=64, state_dim=9, action_dim=7, horizon=16, q_hidden=(512,) * 4, num_q=2
@@ -191,7 +286,15 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--smolvla-scale", type=float, default=1.0, help="width scale of the SmolVLM sizes")
-    parser.add_argument("--skip", nargs="*", default=[], choices=["diffusion", "smolvla", "critic"])
+    parser.add_argument("--groot-scale", type=float, default=0.25, help="width scale of GR00T N1.7's sizes")
+    parser.add_argument(
+        "--policy",
+        nargs="*",
+        default=["critic", "diffusion", "smolvla"],
+        choices=["critic", "diffusion", "smolvla", "groot"],
+        help="what to measure",
+    )
+    parser.add_argument("--skip", nargs="*", default=[], choices=["diffusion", "smolvla", "critic", "groot"])
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
     args = parser.parse_args()
     if args.threads:
@@ -200,13 +303,16 @@ def main() -> None:
     print(
         f"device {args.device}, torch {torch.__version__}, {torch.get_num_threads()} CPU threads, median of {args.repeats}"
     )
+    chosen = [p for p in args.policy if p not in args.skip]
     with torch.no_grad():
-        if "critic" not in args.skip:
+        if "critic" in chosen:
             bench_critic(args.repeats)
-        if "diffusion" not in args.skip:
+        if "diffusion" in chosen:
             bench_diffusion(args.device, args.repeats)
-        if "smolvla" not in args.skip:
+        if "smolvla" in chosen:
             bench_smolvla(args.device, args.repeats, args.smolvla_scale)
+        if "groot" in chosen:
+            bench_groot(args.device, args.repeats, args.groot_scale)
 
 
 if __name__ == "__main__":

@@ -52,6 +52,10 @@ def read_policy_config(
     known = sorted(k for k in policies.PreTrainedConfig.get_known_choices() if k not in (refuse or {}))
     if kind not in known:
         raise DeasError(f"{file}: unknown {role} type {kind!r}; valid LeRobot policy types: {known}")
+    if kind == "groot" and path.is_dir():  # GR00T loads its base model and tokenizer from elsewhere
+        from deas_vla.adapters.lerobot_groot import check_groot_checkpoint
+
+        check_groot_checkpoint(path)
     with tempfile.TemporaryDirectory() as tmp:
         shutil.copyfile(file, Path(tmp) / CONFIG_NAME)  # LeRobot reads <folder>/config.json only
         try:
