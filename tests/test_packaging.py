@@ -78,3 +78,29 @@ def test_wheel_contains_adapters_and_recipes_under_deas_vla(tmp_path):
     assert not any(n.startswith(("adapters/", "recipes/", "tests/")) for n in names)
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "deas-vla = deas_vla.cli:main" in zipfile.ZipFile(wheel).read(entry).decode()
+
+
+def test_no_import_crosses_from_the_core_to_the_lerobot_plugin():
+    """The plugin (lerobot_policy_deas) imports the core; the core never imports the plugin, not even
+    lazily: `deas-vla guided` reaches it through the plugin's `deas_vla.commands` entry point."""
+    import ast
+    import importlib.metadata
+
+    crossing = []
+    for path in _module_files():
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            crossing += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] == "lerobot_policy_deas"]
+    assert crossing == []
+    plugin_toml = (ROOT / "lerobot_policy_deas" / "pyproject.toml").read_text()
+    assert '[project.entry-points."deas_vla.commands"]' in plugin_toml
+    assert 'guided = "lerobot_policy_deas.guided:COMMANDS"' in plugin_toml
+    if "lerobot_policy_deas" in {d.metadata.get("Name") for d in importlib.metadata.distributions()}:
+        eps = importlib.metadata.entry_points(group="deas_vla.commands")
+        assert [(e.name, e.value) for e in eps] == [("guided", "lerobot_policy_deas.guided:COMMANDS")]

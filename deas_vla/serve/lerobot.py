@@ -108,15 +108,17 @@ def admit_deas() -> list[str]:
     from deas_vla.errors import require
 
     require("lerobot", "lerobot", "deas-vla serve --protocol lerobot")
-    try:
-        import lerobot_policy_deas  # noqa: F401  (registers the 'deas' config and policy classes)
-    except ModuleNotFoundError as exc:
-        if exc.name != "lerobot_policy_deas":
-            raise
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.utils.import_utils import register_third_party_plugins
+
+    # LeRobot's own plugin discovery registers 'deas' (the core never imports the plugin by name)
+    if "deas" not in PreTrainedConfig.get_known_choices():
+        register_third_party_plugins()
+    if "deas" not in PreTrainedConfig.get_known_choices():
         raise DeasError(
             "deas-vla serve --protocol lerobot needs the lerobot_policy_deas plugin: pip install -e "
             "./lerobot_policy_deas (from the deas-vla repository; `make setup` installs it)"
-        ) from exc
+        )
     from lerobot.async_inference import constants
 
     if "deas" not in constants.SUPPORTED_POLICIES:
@@ -127,9 +129,10 @@ def admit_deas() -> list[str]:
 def load_guided(folder: str, overrides: dict[str, Any], device: str) -> Any:
     """The guided policy of ``folder`` (``DeasPolicy``) with sampling ``overrides`` applied."""
     from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class
 
-    from lerobot_policy_deas import DeasConfig, DeasPolicy
-
+    admit_deas()
+    DeasConfig, DeasPolicy = PreTrainedConfig.get_choice_class("deas"), get_policy_class("deas")
     root = Path(folder).expanduser()
     if not (root / "config.json").is_file():
         raise DeasError(
