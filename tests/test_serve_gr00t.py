@@ -325,6 +325,20 @@ def test_n15_clients_msgpack_config_and_torch(n15_server, critic_dir):
     assert got["info"]["deas"]["index"] == result.index.tolist() and got["info"]["deas"]["n"] == 3
     for key, value in want.items():
         np.testing.assert_allclose(got[key], value, rtol=1e-5, atol=1e-5)
+    cv2 = pytest.importorskip("cv2")
+    frames = gr00t_obs(None, seed=6)  # RobotInferenceClient(encode_video=True): JPEG per frame
+    jpeg = {
+        k: [cv2.imencode(".jpg", f)[1].tobytes() for f in v] if "video" in k else v for k, v in frames.items()
+    }
+    got = c.get_action_with_config(jpeg, {"seed": 2, "return_info": True})
+    decoded = {
+        k: np.stack([cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in v])
+        if "video" in k
+        else v
+        for k, v in jpeg.items()
+    }
+    want, _ = _expected(policy, critic_dir, decoded, 2)
+    np.testing.assert_allclose(got["action.eef_pos"], want["action.eef_pos"], rtol=1e-5, atol=1e-5)
     plain = c.get_action(gr00t_obs(None, seed=4))  # unbatched, no options: (T, d) per part, no info
     assert sorted(plain) == sorted(f"action.{k}" for k in ACTION_PARTS)
     assert plain["action.eef_pos"].shape == (H, 3)

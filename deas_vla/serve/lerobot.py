@@ -268,32 +268,13 @@ def serve_lerobot(
 
     import grpc
 
-    server_class = make_server_class()
-    from lerobot.async_inference.configs import PolicyServerConfig
-    from lerobot.transport import services_pb2_grpc
-
-    pinned = pinned_path = None
-    if guided:
-        pinned = load_guided(guided, overrides, device)
-        pinned_path = Path(guided).expanduser().resolve()
-    elif overrides:
-        raise DeasError(f"{sorted(overrides)} need --policy (the guided folder to apply them to)")
-    config = PolicyServerConfig(
-        host=host,
-        port=port or 8080,
-        fps=fps,
-        inference_latency=1 / fps if inference_latency is None else inference_latency,
-        obs_queue_timeout=obs_queue_timeout,
-    )
-    servicer = server_class(config, pinned=pinned, pinned_path=pinned_path, max_bytes=max_request_bytes)
     options = [
         ("grpc.so_reuseport", 0),
         ("grpc.max_receive_message_length", max_request_bytes),
         ("grpc.max_send_message_length", max_request_bytes),
     ]
     server = grpc.server(futures.ThreadPoolExecutor(max_workers=4), options=options)
-    services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
-    try:
+    try:  # the port first: a taken one fails before LeRobot and the policy load
         bound = server.add_insecure_port(f"{host}:{port}")
     except RuntimeError as exc:
         bound, error = 0, exc
@@ -301,15 +282,37 @@ def serve_lerobot(
         error = None
     if not bound:
         raise DeasError(
-            f"cannot listen on {host}:{port}: the port is in use or the address is not this host's ({error or 'bind failed'})"
+            f"cannot listen on {host}:{port}: the port is in use or the address is not this host's "
+            f"({error or 'bind failed'})"
         )
-    server.start()
-    on_ready(f"serving LeRobot async inference (policy types {supported_line(guided)}) on {host}:{bound}")
+    servicer = None
     try:
+        server_class = make_server_class()
+        from lerobot.async_inference.configs import PolicyServerConfig
+        from lerobot.transport import services_pb2_grpc
+
+        pinned = pinned_path = None
+        if guided:
+            pinned = load_guided(guided, overrides, device)
+            pinned_path = Path(guided).expanduser().resolve()
+        elif overrides:
+            raise DeasError(f"{sorted(overrides)} need --policy (the guided folder to apply them to)")
+        config = PolicyServerConfig(
+            host=host,
+            port=bound,
+            fps=fps,
+            inference_latency=1 / fps if inference_latency is None else inference_latency,
+            obs_queue_timeout=obs_queue_timeout,
+        )
+        servicer = server_class(config, pinned=pinned, pinned_path=pinned_path, max_bytes=max_request_bytes)
+        services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
+        server.start()
+        on_ready(f"serving LeRobot async inference (policy types {supported_line(guided)}) on {host}:{bound}")
         while not stop.wait(0.1):
             pass
     finally:
-        servicer.stop()
+        if servicer is not None:
+            servicer.stop()
         server.stop(grace=0.3).wait(1.0)
     return 0
 

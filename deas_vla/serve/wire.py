@@ -179,11 +179,17 @@ _TORCH_NAMES = ("numpy._core.multiarray._reconstruct", "numpy.core.multiarray._r
 
 def _torch_load(raw: bytes) -> Any:
     import torch
-    from numpy import dtypes as np_dtypes
-    from numpy._core.multiarray import _reconstruct
+
+    try:
+        from numpy._core.multiarray import _reconstruct
+    except ImportError:  # numpy < 2
+        from numpy.core.multiarray import _reconstruct
 
     allowed: list[Any] = [(_reconstruct, name) for name in _TORCH_NAMES]
-    allowed += [np.ndarray, np.dtype] + [getattr(np_dtypes, n) for n in np_dtypes.__all__]
+    dtype_classes = getattr(np, "dtypes", None)  # numpy >= 1.25 pickles dtypes by these classes
+    allowed += [np.ndarray, np.dtype] + [
+        getattr(dtype_classes, n) for n in getattr(dtype_classes, "__all__", [])
+    ]
     try:
         with torch.serialization.safe_globals(allowed):
             return torch.load(io.BytesIO(raw), weights_only=True, map_location="cpu")
