@@ -108,6 +108,23 @@ def test_shared_prefix_equals_the_naive_path_exactly(groot):
     assert not torch.allclose(shared.sample_chunks(obs, 4, gen(2)), a)
 
 
+def test_shared_prefix_equals_the_naive_path_under_bf16_autocast(groot):
+    """LeRobot's default use_bf16 = True: the pieces run under the same autocast as get_action."""
+    policy = groot["policy"]
+    obs = groot_obs(2, tasks=TASKS)
+    policy.config.use_bf16 = True
+    try:
+        a = adapter_of(groot).sample_chunks(obs, 3, gen(1))
+        b = adapter_of(groot, shared_prefix=False).sample_chunks(obs, 3, gen(1))
+        torch.manual_seed(draw_seed(gen(3)))
+        reference = groot["post"](policy.predict_action_chunk(groot["pre"](dict(obs))))
+        one = adapter_of(groot).sample_chunks(obs, 1, gen(3))[:, 0]
+    finally:
+        policy.config.use_bf16 = False
+    assert torch.equal(a, b) and torch.equal(one, reference)
+    assert not torch.equal(a, adapter_of(groot).sample_chunks(obs, 3, gen(1)))  # bf16 changed the numbers
+
+
 def test_one_observation_without_batch_dim(groot):
     obs = {k: (v[0] if torch.is_tensor(v) else v[0]) for k, v in groot_obs(1).items()}
     shared = adapter_of(groot).sample_chunks(obs, 3, gen(5))
