@@ -18,10 +18,6 @@ instead. The folder is written beside ``--output`` and loaded back with the plug
 loads; before that, the critic's state and embedding widths are checked against the base
 policy's input features (:func:`~lerobot_policy_deas.modeling_deas.check_fit`), and the
 temporary folders of killed runs are swept.
-
-The command lives in the plugin (it needs the plugin's classes, and the plugin needs the core), so
-no import crosses from the core to the plugin: the plugin's distribution registers it under the
-``deas_vla.commands`` entry-point group, which :mod:`deas_vla.cli` reads.
 """
 
 from __future__ import annotations
@@ -177,6 +173,9 @@ def run(cfg: GuidedConfig) -> int:
     return 0
 
 
+# The command lives in the plugin (it needs the plugin's classes, and the plugin needs the core), so no
+# import crosses from the core to the plugin: this distribution registers COMMANDS under the
+# `deas_vla.commands` entry-point group (pyproject.toml), which deas_vla.cli reads.
 COMMANDS = [
     Command(
         "guided",
