@@ -92,6 +92,21 @@ def read_condition(folder: str | Path) -> dict[str, Any] | None:
     return None
 
 
+def raw_input_features(features: dict[str, Any], source: str | Path | Any) -> dict[str, Any]:
+    """The policy's input features as a raw observation holds them. ``source``: its checkpoint folder
+    or its preprocessor. With the ``state`` route, ``observation.state`` has one entry less than the
+    policy's config says (the preprocessor appends the label)."""
+    if isinstance(source, str | Path):
+        route = (read_condition(source) or {}).get("route")
+    else:
+        steps = [s for s in getattr(source, "steps", []) if type(s).__name__ == "AdvantageConditionStep"]
+        route = steps[0].route if steps else None
+    ft = features.get(STATE_KEY)
+    if route != "state" or ft is None:
+        return features
+    return {**features, STATE_KEY: type(ft)(type=ft.type, shape=(int(ft.shape[0]) - 1, *ft.shape[1:]))}
+
+
 def check_condition(folder: str | Path, asked: str | None) -> dict[str, Any] | None:
     """Refuse a conditioning request that does not fit the checkpoint in ``folder``.
 

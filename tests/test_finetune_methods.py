@@ -5,6 +5,7 @@ bad input."""
 from __future__ import annotations
 
 import copy
+import json
 
 import numpy as np
 import pytest
@@ -202,10 +203,13 @@ def ft_data(tmp_path_factory):
     experts = write_dataset(tmp / "experts", [10, 12], [True, True], 1)
     adv = np.random.default_rng(3).normal(size=12 + 14 + 9 + 16)
     scores = write_scores(rollouts, tmp / "scores", adv)
+    config = policy_config(tmp / "cfg", "diffusion")
+    # DDIM: deterministic given the initial noise, so a guided policy's action can be compared exactly
+    config.write_text(json.dumps({**json.loads(config.read_text()), "noise_scheduler_type": "DDIM"}))
     base = finetune(
         FinetuneConfig(
             dataset=[str(experts)],
-            policy_config=str(policy_config(tmp / "cfg", "diffusion")),
+            policy_config=str(config),
             mode="bc",
             steps=2,
             batch_size=8,
@@ -237,8 +241,6 @@ def _conditioned_cfg(d, out, **kw):
 
 
 def test_finetune_advantage_conditioned_trains_on_all_frames_and_conditions_at_inference(ft_data):
-    import json
-
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
@@ -336,3 +338,58 @@ def test_advantage_conditioned_bad_input_is_one_error_line_and_writes_nothing(ft
     )
     assert "already trained with advantage conditioning" in line
     assert not (out / "model.safetensors").exists() and not (out / "checkpoints").exists()
+
+
+def test_a_guided_folder_on_a_conditioned_policy_conditions_at_inference(ft_data, tmp_path):
+    """``deas-vla guided`` over an advantage-conditioned checkpoint: with one candidate, the guided
+    policy's action is the checkpoint's own action conditioned on positive (its preprocessor adds the
+    label; the critic reads the dataset's raw 3-dim state), not the one conditioned on negative."""
+    pytest.importorskip("lerobot_policy_deas")
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from deas_vla import cli
+    from deas_vla.conditioning import LABEL_KEY
+    from deas_vla.critic import Critic, CriticConfig
+    from deas_vla.finetune import finetune
+    from lerobot_policy_deas import DeasPolicy
+
+    cond = finetune(_conditioned_cfg(ft_data, tmp_path / "cond", steps=4, lr=0.05))
+    critic = tmp_path / "critic"
+    Critic(
+        CriticConfig(
+            embedding_dim=5,
+            state_dim=3,
+            action_dim=2,
+            horizon=4,
+            q_hidden=(8,),
+            v_hidden=(8,),
+            embedding_fingerprint={"source": "column", "key": "observation.environment_state", "dim": 5},
+        )
+    ).save_pretrained(critic)
+    guided = tmp_path / "guided"
+    argv = ["guided", "--policy", str(cond), "--critic", str(critic), "--n", "1", "--seed", "7"]
+    assert cli.main([*argv, "--output", str(guided)]) == 0
+    policy = DeasPolicy.from_pretrained(guided)
+    base = DiffusionPolicy.from_pretrained(str(cond)).eval()
+    pre, _ = make_pre_post_processors(base.config, pretrained_path=str(cond))
+    obs = {"observation.state": torch.randn(2, 3), "observation.environment_state": torch.randn(2, 5)}
+    policy.reset()
+    with torch.inference_mode():
+        got = policy.select_action(dict(obs))
+        actions = {}
+        for name, label in (("positive", 1.0), ("negative", 0.0)):
+            base.reset()
+            noise = torch.randn((2, base.config.horizon, 2), generator=torch.Generator().manual_seed(7))
+            batch = pre({**obs, LABEL_KEY: torch.full((2,), label)})
+            actions[name] = _post(cond, base.select_action(batch, noise=noise))
+    torch.testing.assert_close(got, actions["positive"], rtol=1e-5, atol=1e-5)
+    assert float((actions["positive"] - actions["negative"]).abs().max()) > 1e-4
+
+
+def _post(folder, action):
+    from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
+    from lerobot.policies.factory import make_pre_post_processors
+
+    cfg = DiffusionPolicy.from_pretrained(str(folder)).config
+    return make_pre_post_processors(cfg, pretrained_path=str(folder))[1](action)

@@ -120,10 +120,12 @@ class LeRobotAdapter(PolicyAdapter):
         carrying the history. Images ``(C, H, W)`` are checked on ``C`` only (channels first) unless
         ``exact_image_size``.
         """
+        from deas_vla.conditioning import raw_input_features
+
         cfg = self.policy.config
         steps = int(getattr(cfg, "n_obs_steps", 1) or 1)
         leads: dict[str, tuple[int, ...]] = {}
-        for key, feature in cfg.input_features.items():
+        for key, feature in raw_input_features(cfg.input_features, self.preprocessor).items():
             value = obs.get(key)
             if not hasattr(value, "shape"):
                 continue

@@ -154,8 +154,10 @@ def check_input_widths(base_cfg: PreTrainedConfig, critic: Critic, base_file: Pa
     """The critic's state keys and embedding column, where they are input features of the base
     policy, have the widths the critic was trained on (the sampler reads them from the same
     observation the base policy gets, flattened per observation)."""
+    from deas_vla.conditioning import raw_input_features
+
     c = critic.config
-    inputs = dict(base_cfg.input_features or {})
+    inputs = raw_input_features(dict(base_cfg.input_features or {}), base_file.parent)  # (without the advantage label)
     reads = []
     if c.state_dim:
         keys = [k.strip() for k in (c.state_key or "").split(",") if k.strip()]
