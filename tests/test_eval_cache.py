@@ -159,6 +159,7 @@ def test_a_seed_that_does_not_repeat_its_kept_outcome_stops_the_run(tmp_path: Pa
     (entry,) = cache.glob("*.json")
     record = json.loads(entry.read_text())
     record["episodes"][str(SEEDS[1])]["length"] += 1  # as if the env had changed under the same key
+    record["checksum"] = records_checksum(record)
     entry.write_text(json.dumps(record))
     # tracing V runs the base's episodes again, which meets the altered record
     with pytest.raises(DeasError, match=rf"{entry.name}: base on seed {SEEDS[1]} gave .* does not repeat"):
