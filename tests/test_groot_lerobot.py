@@ -60,7 +60,15 @@ def groot(tmp_path_factory: pytest.TempPathFactory) -> dict:
     base = write_tiny_groot_base(root / "base", qwen)
     policy, pre, post = make_groot(base, qwen)
     checkpoint = save_groot_checkpoint(root / "checkpoint", policy, pre, post)
-    return {"root": root, "qwen": qwen, "base": base, "policy": policy, "pre": pre, "post": post, "ckpt": checkpoint}
+    return {
+        "root": root,
+        "qwen": qwen,
+        "base": base,
+        "policy": policy,
+        "pre": pre,
+        "post": post,
+        "ckpt": checkpoint,
+    }
 
 
 def adapter_of(groot: dict, **kwargs) -> GrootAdapter:
@@ -337,7 +345,15 @@ def test_base_model_path_missing_weights_or_a_hub_id_offline(groot, pipeline, tm
     (ckpt / "config.json").write_text(json.dumps({**config, "base_model_path": "nvidia/GR00T-N1.7-3B"}))
     line = _embed_error(ckpt, pipeline["data"], tmp_path / "o2", capsys)
     assert "base_model_path 'nvidia/GR00T-N1.7-3B'" in line and "HF_HUB_OFFLINE is set" in line
-    argv = ["guided", "--policy", str(ckpt), "--critic", str(pipeline["critic"]), "--output", str(tmp_path / "g")]
+    argv = [
+        "guided",
+        "--policy",
+        str(ckpt),
+        "--critic",
+        str(pipeline["critic"]),
+        "--output",
+        str(tmp_path / "g"),
+    ]
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "base_model_path 'nvidia/GR00T-N1.7-3B'" in err[0], err

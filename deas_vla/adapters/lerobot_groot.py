@@ -60,7 +60,9 @@ class _Prefix:
 
 
 def _steps(pipeline: Any, registry_name: str) -> list[Any]:
-    return [s for s in getattr(pipeline, "steps", []) if getattr(type(s), "_registry_name", None) == registry_name]
+    return [
+        s for s in getattr(pipeline, "steps", []) if getattr(type(s), "_registry_name", None) == registry_name
+    ]
 
 
 class GrootAdapter(LeRobotAdapter):
@@ -136,7 +138,8 @@ class GrootAdapter(LeRobotAdapter):
         )
 
     def _prefix(self, batch: dict[str, Any]) -> _Prefix:
-        """The backbone and ``_encode_features`` on a preprocessed batch, as ``GR00TN17.get_action`` runs them."""
+        """The backbone and ``_encode_features`` on a preprocessed batch, as ``GR00TN17.get_action``
+        runs them."""
         model = self.policy._groot_model
         inputs = self.policy._filter_groot_inputs(batch, include_action=False)
         with self._autocast():
@@ -175,7 +178,8 @@ class GrootAdapter(LeRobotAdapter):
         return actions[:, : self.policy._resolve_prediction_horizon(actions), : self.action_dim]
 
     def _postprocess(self, actions: torch.Tensor, b: int, n: int) -> torch.Tensor:
-        """``(B * N, H, A)`` normalised -> ``(B, N, H', A)``: the postprocessor on each candidate's ``(B, H, A)``."""
+        """``(B * N, H, A)`` normalised -> ``(B, N, H', A)``: the postprocessor on each candidate's
+        ``(B, H, A)``."""
         per = actions.reshape(b, n, *actions.shape[1:])
         return torch.stack([torch.as_tensor(self.postprocessor(per[:, i])) for i in range(n)], dim=1).float()
 
@@ -184,7 +188,9 @@ class GrootAdapter(LeRobotAdapter):
         must hold as many valid tokens); ``pixel_values`` is sliced by the patches of their images."""
         inputs = self.policy._filter_groot_inputs(batch, include_action=False)
         if any(k in inputs for k in ("pixel_values_videos", "video_grid_thw")):
-            raise DeasError(f"{self.name}: video inputs (pixel_values_videos) are not supported by the adapter")
+            raise DeasError(
+                f"{self.name}: video inputs (pixel_values_videos) are not supported by the adapter"
+            )
         grid = inputs["image_grid_thw"]
         per_row, rest = divmod(int(grid.shape[0]), b)
         if rest:
@@ -254,7 +260,8 @@ class GrootAdapter(LeRobotAdapter):
 
     @torch.no_grad()
     def embed(self, obs: Any) -> torch.Tensor:
-        """Mean over valid tokens of the backbone features after ``vlln`` + ``vl_self_attention``: ``(B, D)``."""
+        """Mean over valid tokens of the backbone features after ``vlln`` + ``vl_self_attention``:
+        ``(B, D)`` float32."""
         batch, b = self._preprocess(obs)
         return self._embedding(batch, self._prefix(batch), b)
 
@@ -308,15 +315,16 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def check_groot_base(base: str, where: str) -> None:
-    """``base`` (a GR00T config's ``base_model_path``) is a complete local N1.7 folder or a loadable hub id."""
+    """``base`` (a GR00T config's ``base_model_path``) is a complete local N1.7 folder or a hub id
+    that loads here."""
     folder = Path(base).expanduser()
     if folder.is_dir():
         if not (folder / "config.json").is_file():
             raise DeasError(f"{folder / 'config.json'}: not found (base_model_path in {where})")
         if not any((folder / name).is_file() for name in WEIGHT_FILES):
             raise DeasError(
-                f"{folder / WEIGHT_FILES[0]}: not found (base_model_path in {where}: a GR00T N1.7 folder holds "
-                "config.json and model.safetensors)"
+                f"{folder / WEIGHT_FILES[0]}: not found (base_model_path in {where}: a GR00T N1.7 "
+                "folder holds config.json and model.safetensors)"
             )
         return
     if folder.is_absolute() or base.startswith((".", "~")) or base.count("/") != 1:
@@ -342,7 +350,8 @@ def check_groot_tokenizer(model_name: str, where: str) -> None:
     problem = _hub_problem(model_name) if model_name.count("/") == 1 else "no such folder"
     if problem:
         raise DeasError(
-            f"the tokenizer {model_name!r} (model_name of the {VLM_STEP} step in {where}) cannot load: {problem}"
+            f"the tokenizer {model_name!r} (model_name of the {VLM_STEP} step in {where}) cannot load: "
+            f"{problem}"
         )
 
 
@@ -359,7 +368,9 @@ def check_groot_checkpoint(folder: str | Path) -> None:
         raise DeasError(f"{folder / 'model.safetensors'}: not found (the policy's weights)")
     for name in ("policy_preprocessor.json", "policy_postprocessor.json"):
         if not (folder / name).is_file():
-            raise DeasError(f"{folder / name}: not found (save it with preprocessor/postprocessor.save_pretrained)")
+            raise DeasError(
+                f"{folder / name}: not found (save it with preprocessor/postprocessor.save_pretrained)"
+            )
     base = config.get("base_model_path")
     if not isinstance(base, str) or not base:
         raise DeasError(f"{config_file}: no base_model_path (the GR00T N1.7 model the policy is built on)")
