@@ -393,3 +393,46 @@ def _post(folder, action):
 
     cfg = DiffusionPolicy.from_pretrained(str(folder)).config
     return make_pre_post_processors(cfg, pretrained_path=str(folder))[1](action)
+
+
+# ---- the anchor: LeRobot's own update ------------------------------------------------------------------
+def test_update_step_is_lerobot_trains_update_policy_on_the_same_batches():
+    """``deas-vla finetune``'s gradient step against ``lerobot-train``'s ``update_policy``: the same
+    tiny Diffusion policy, optimiser and scheduler presets (warm-up + cosine), batches and noise give
+    bit-identical weights and learning rates after several steps, so a difference between the two
+    fine-tunes comes from what they feed the step (data, sampling, normalisation), not the step."""
+    from accelerate import Accelerator
+    from lerobot.scripts.lerobot_train import update_policy
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
+    from deas_vla.finetune import FinetuneConfig
+    from deas_vla.finetune.loop import update_step
+    from deas_vla.finetune.policy import build_optimizer
+    from tests.fixtures.tiny_models import make_diffusion
+
+    ours, pre, _ = make_diffusion()
+    theirs = copy.deepcopy(ours)
+    cfg = FinetuneConfig(dataset=["unused"], policy="unused", steps=6, lr=3e-3)
+    accelerator = Accelerator(cpu=True)
+    opt_a, sched_a, clip = build_optimizer(ours, cfg)
+    opt_b, sched_b, _ = build_optimizer(theirs, cfg)
+    assert sched_a is not None and clip > 0  # the presets: warm-up + cosine, clipping at 10
+    metrics = {k: AverageMeter(k, ":.3f") for k in ("loss", "grad_norm", "lr", "update_s")}
+    tracker = MetricsTracker(4, 100, 2, metrics, accelerator=accelerator)
+    ours.train()
+    for step in range(6):
+        batch = pre(_train_batch(ours, seed=step))
+        torch.manual_seed(100 + step)
+        update_step(ours, dict(batch), opt_a, accelerator, sched_a, clip)
+        torch.manual_seed(100 + step)
+        tracker, _ = update_policy(
+            tracker, theirs, dict(batch), opt_b, clip, accelerator, lr_scheduler=sched_b
+        )
+        assert opt_a.param_groups[0]["lr"] == opt_b.param_groups[0]["lr"]
+    changed = 0
+    for (name, a), b in zip(ours.state_dict().items(), theirs.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+        changed += 1
+    assert changed and not torch.equal(
+        next(iter(ours.parameters())), next(iter(make_diffusion()[0].parameters()))
+    )
