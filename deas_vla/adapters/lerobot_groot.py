@@ -332,8 +332,8 @@ def check_groot_base(base: str, where: str) -> None:
     problem = _hub_problem(base)
     if problem:
         raise DeasError(
-            f"base_model_path {base!r} in {where} is a hub id, but {problem}: point base_model_path at a "
-            "local GR00T N1.7 folder (config.json + model.safetensors)"
+            f"base_model_path {base!r} in {where} is no folder here, and as a hub id {problem}: point "
+            "base_model_path at a local GR00T N1.7 folder (config.json + model.safetensors)"
         )
 
 
