@@ -82,6 +82,8 @@ def test_method_table_costs_and_selection() -> None:
         "filtered-bc",
         "bc-all",
         "awr",
+        "advantage-conditioned",
+        "distill",
         "iql-h1",
         "qc",
         "deas",
@@ -91,7 +93,8 @@ def test_method_table_costs_and_selection() -> None:
         "finetuned-deas",
     ]
     costs = {m.name: m.cost(10) for m in METHODS.values()}
-    assert [n for n, c in costs.items() if c == 1] == ["base", "filtered-bc", "bc-all", "awr", "finetuned"]
+    one_x = ["base", "filtered-bc", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
+    assert [n for n, c in costs.items() if c == 1] == one_x
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
     # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy
     assert {m.name for m in METHODS.values() if m.policy == ACTOR} == {"iql-h1", "qc", "deas", "deas-softmax"}

@@ -436,3 +436,27 @@ def test_update_step_is_lerobot_trains_update_policy_on_the_same_batches():
     assert changed and not torch.equal(
         next(iter(ours.parameters())), next(iter(make_diffusion()[0].parameters()))
     )
+
+
+# ---- the demo's records ------------------------------------------------------------------------------
+def test_the_demo_builds_the_new_methods_from_their_own_stages():
+    from deas_vla.recipes.demo.config import DemoConfig
+    from deas_vla.recipes.demo.stages import finetuned_policies, stage_settings
+    from deas_vla.recipes.demo.workbench import policy_sources
+    from deas_vla.recipes.methods import METHODS
+
+    cfg = DemoConfig(policy="diffusion", quick=True, methods=("advantage-conditioned", "distill")).resolved()
+    assert cfg.policies_needed() == ["base", "advantage-conditioned", "distill"]
+    assert cfg.critics_needed() == ["deas"]  # the labels and the guided collection need the DEAS critic
+    assert METHODS["advantage-conditioned"].cost(10) == METHODS["distill"].cost(10) == 1
+    folders = finetuned_policies()
+    sources = policy_sources(cfg)
+    for name in ("advantage-conditioned", "distill"):
+        assert sources[name].endswith(folders[name])
+    settings = stage_settings(cfg)
+    # distill's data depends on N (best-of-N at collection), the conditioned policy on the DEAS critic
+    assert settings["policy_distill"]["n"] == settings["guided_rollouts"]["n"] == cfg.n
+    assert settings["policy_advantage_conditioned"]["horizon"] == cfg.horizon
+    scripted = DemoConfig(policy="scripted", quick=True, methods=("distill",))
+    with pytest.raises(DeasError, match="fine-tuned methods need --policy diffusion"):
+        scripted.resolved()

@@ -85,6 +85,21 @@ METHODS: dict[str, Method] = {
             "min(exp(A / beta), 20) of the DEAS critic (normalised to mean 1)",
         ),
         Method(
+            "advantage-conditioned",
+            "Advantage-conditioned (RECAP, fine-tuned)",
+            policy="advantage-conditioned",
+            description="the base policy fine-tuned on the BC demos + all rollouts, each frame labelled "
+            "1[A >= the 70% quantile of the DEAS advantages] (demos positive) as one extra state entry "
+            "(zero-initialised columns), run conditioned on positive",
+        ),
+        Method(
+            "distill",
+            "Distilled best-of-N (fine-tuned)",
+            policy="distill",
+            description="the base policy fine-tuned by BC on the BC demos + the successful episodes of one "
+            "collection by the base guided by the DEAS critic (best-of-N paid once, at collection)",
+        ),
+        Method(
             "iql-h1",
             "H=1 critic (IQL-style), greedy",
             policy=ACTOR,

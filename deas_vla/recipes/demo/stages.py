@@ -433,6 +433,38 @@ def demos_and_deas_weighted_rollouts(run: DemoRun) -> dict[str, Any]:
     return {"datasets": [run.dir / "bc_demos", data], "scores": [scores]}
 
 
+def demos_and_guided_successes(run: DemoRun) -> dict[str, Any]:
+    """``finetune`` data of ``distill``: the BC demos + the successful episodes of one collection of
+    ``--episodes`` by the base policy guided by the DEAS critic (best-of-``--n``, greedy), on the
+    collection seeds after the rollouts' (those of ``--rounds 2``'s collection)."""
+    from deas_vla.recipes.demo.workbench import SourceRunner, policy_sources
+    from deas_vla.recipes.robosuite_env import seeds
+    from deas_vla.recipes.rollouts import any_success, successful_episodes
+
+    cfg = run.cfg
+    critic = str(critic_dir(cfg, "deas"))
+    runner = SourceRunner(policy_sources(cfg)["base"], cfg.task, cfg.seed, critic=critic, n=cfg.n)
+    guided = run.dir / "guided_rollouts"
+    collect_stage(
+        cfg,
+        run.env,
+        runner,
+        guided,
+        cfg.episodes,
+        policy_name="base-deas-guided",
+        desc="collect guided rollouts (base + DEAS best-of-N)",
+        episode_seeds=seeds("collect", 2 * cfg.episodes, cfg.task)[cfg.episodes :],
+    )
+    sets = [run.dir / "bc_demos"]
+    if any_success(guided):
+        sets.append(successful_episodes(guided, run.dir / "guided_success")[0])
+    return {"datasets": sets}
+
+
+def _guided_settings(c: DemoConfig) -> dict[str, Any]:
+    return CRITICS["deas"].settings(c) | {"n": c.n}
+
+
 def _finetune(data: Callable[[DemoRun], dict[str, Any]], mode: str, folder: str, run: DemoRun) -> dict[str, Any]:
     from deas_vla.recipes.demo.diffusion import train_policy
 
@@ -457,16 +489,18 @@ def finetune_stage(
     mode: str = "bc",
     critic: str | None = None,
     extra: Sequence[tuple[str, Settings]] = (),
+    more: Settings | None = None,
 ) -> Stage:
     """The stage of the fine-tuned policy ``policy``: ``finetune`` (``mode``) from the base
     checkpoint on ``data(run)`` (``datasets``, ``scores``: the arguments of
     :func:`~deas_vla.recipes.demo.diffusion.train_policy`); ``critic``: the critic kind its data
-    depends on; ``extra``: the folders ``data`` writes, with what they depend on."""
+    depends on; ``extra``: the folders ``data`` writes, with what they depend on; ``more``: further
+    settings its data depends on."""
     folder = "policy_" + policy.replace("-", "_")
 
     def settings(c: DemoConfig) -> dict[str, Any]:
         base = CRITICS[critic].settings(c) if critic else rollout_settings(c)
-        return base | finetune_settings(c)
+        return base | finetune_settings(c) | (more(c) if more else {})
 
     return Stage(
         folder=folder,
@@ -541,6 +575,20 @@ STAGES: tuple[Stage, ...] = (
     finetune_stage("bc-all", demos_and_rollouts),
     finetune_stage(
         "awr", demos_and_deas_weighted_rollouts, mode="awr", critic="deas", extra=(("scores", CRITICS["deas"].settings),)
+    ),
+    finetune_stage(
+        "advantage-conditioned",
+        demos_and_deas_weighted_rollouts,
+        mode="advantage-conditioned",
+        critic="deas",
+        extra=(("scores", CRITICS["deas"].settings),),
+    ),
+    finetune_stage(
+        "distill",
+        demos_and_guided_successes,
+        critic="deas",
+        extra=(("guided_rollouts", _guided_settings), ("guided_success", _guided_settings)),
+        more=_guided_settings,
     ),
     critic_stage("qc"),
 )
