@@ -460,3 +460,20 @@ def test_the_demo_builds_the_new_methods_from_their_own_stages():
     scripted = DemoConfig(policy="scripted", quick=True, methods=("distill",))
     with pytest.raises(DeasError, match="fine-tuned methods need --policy diffusion"):
         scripted.resolved()
+
+
+def test_the_labels_score_writes_follow_the_quantile_asked_for(ft_data):
+    """``deas-vla score``'s table (``score_table``, what it writes to scores.parquet): the share of
+    frames in ``advantage_positive`` is the fraction asked for, and they are the top advantages."""
+    from deas_vla.data.load import load_rollouts
+    from deas_vla.score import score_table
+
+    r = load_rollouts(ft_data["rollouts"], extra_keys=("index",))
+    adv = ft_data["adv"]
+    for p in (0.1, 0.3, 0.6):
+        columns, summary = score_table(
+            r, r.extra["index"].astype(np.int64), adv, np.zeros_like(adv), positive_fraction=p
+        )
+        positive = np.asarray(columns["advantage_positive"], dtype=bool)
+        assert positive.sum() == np.ceil(p * len(adv))
+        assert adv[positive].min() > adv[~positive].max()
