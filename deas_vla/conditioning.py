@@ -141,9 +141,9 @@ def insert_step(pre: Any, route: str, inference_label: str = "positive") -> Any:
     steps = list(pre.steps)
     if route == "task":
         names = [type(s).__name__ for s in steps]
-        at = next(
-            i for i, n in enumerate(names) if n in ("NewLineTaskProcessorStep", "TokenizerProcessorStep")
-        )
+        # before the first step that reads the task text: SmolVLA's / pi0's newline steps, pi05's prompt
+        # builder, the tokenizer
+        at = next(i for i, n in enumerate(names) if "NewLine" in n or "Tokenizer" in n)
     else:
         at = len(steps)
         for i, s in enumerate(steps):
