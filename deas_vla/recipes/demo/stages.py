@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 from deas_vla.errors import DeasError
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, RobosuiteEnv
-from deas_vla.recipes.stage_cache import read_json
+from deas_vla.recipes.stage_cache import StageTimer, read_json
 
 if TYPE_CHECKING:
     from deas_vla.recipes.demo.config import DemoConfig
@@ -96,11 +96,10 @@ class Stage:
     """One stage of the demo.
 
     ``folder`` and ``label`` are formatted with the settings (``"policy_{policy}"``), or functions
-    of them; ``run``
-    makes (or resumes, or reuses) ``<run>/<folder>`` and returns what the report reads of it;
-    ``done(run, folder)`` says it was finished before this run (its earlier wall time is kept);
-    ``extra``: the other folders it writes, each with what it depends on; ``policy`` / ``critic``:
-    the policy (a method's ``policy``) or critic kind it makes; ``uses``: the critic kinds it reads.
+    of them; ``run`` makes (or resumes, or reuses) ``<run>/<folder>`` and returns what the report
+    reads of it; ``done(run, folder)`` says it was finished before this run (its earlier wall time
+    is kept); ``extra``: the other folders it writes, each with what it depends on; ``policy``: the
+    policy it makes (a method's ``policy``); ``uses``: the critic kinds it reads.
     """
 
     folder: str | Callable[[DemoConfig], str]
@@ -111,7 +110,6 @@ class Stage:
     done: Callable[[DemoRun, Path], bool]
     extra: tuple[tuple[str, Settings], ...] = ()
     policy: str | None = None
-    critic: str | None = None
     uses: tuple[str, ...] = ()
 
     def folder_in(self, cfg: DemoConfig) -> str:
@@ -525,7 +523,6 @@ def critic_stage(name: str) -> Stage:
         run=partial(_train_critic, name),
         needed=lambda c: name in c.critics_needed(),
         done=lambda run, path: critic_done(path),
-        critic=name,
     )
 
 
@@ -608,18 +605,19 @@ def stage_settings(cfg: DemoConfig) -> dict[str, dict[str, Any]]:
 
 
 def renamed_folders(cfg: DemoConfig) -> dict[str, str]:
-    """Stage folder -> the name it has in runs made with other settings: the DEAS critic's folder
-    follows ``--horizon`` (``critic_h8``), while runs made before folders followed it wrote it as
-    ``critic_h16`` whatever the horizon."""
+    """Stage folder -> another name a run folder may hold the same stage under: the DEAS critic's
+    folder follows ``--horizon`` (``critic_h8``), and a run folder may hold it as ``critic_h16``
+    at any horizon (:func:`~deas_vla.recipes.stage_cache.prepare_stages` moves it to the
+    horizon's name when its recorded settings match)."""
     deas = CRITICS["deas"].folder_in(cfg)
     return {deas: "critic_h16"} if deas != "critic_h16" else {}
 
 
-def run_stages(run: DemoRun, timer: Any) -> None:
+def run_stages(run: DemoRun, timer: StageTimer) -> None:
     """Run every stage the settings need, in order, each timed (a stage finished before is timed
     as reused); what each returns is kept in ``run.made`` by folder."""
+    cfg = run.cfg
     for stage in STAGES:
-        cfg = run.cfg
         if not stage.needed(cfg):
             continue
         folder = stage.folder_in(cfg)
