@@ -232,10 +232,13 @@ class DemoConfig(ExecutorOptions):
             "qc_samples",
             "threads",
             "workers",
+            "batch_size",
+            "horizon",
+            "critic_width",
+            "critic_depth",
+            "bc_batch_size",
+            "camera_size",
         ):
-            if getattr(out, name) < 1:
-                raise DeasError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(out, name)}")
-        for name in ("batch_size", "horizon", "critic_width", "critic_depth", "bc_batch_size", "camera_size"):
             if getattr(out, name) < 1:
                 raise DeasError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(out, name)}")
         for name in ("seed", "critic_seed"):
