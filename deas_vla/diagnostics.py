@@ -162,11 +162,18 @@ def fmt(value: Any, digits: int = 3) -> str:
     return "n/a" if x is None else f"{x:.{digits}f}"
 
 
+def interval_bounds(interval: Any) -> tuple[float, float] | None:
+    """``(lo, hi)`` of an interval read from ``eval.json``; ``None`` where there is none (``null``,
+    missing, or not two numbers)."""
+    if not isinstance(interval, list | tuple) or len(interval) != 2 or None in map(metric, interval):
+        return None
+    return float(interval[0]), float(interval[1])
+
+
 def fmt_interval(interval: Any) -> str:
     """``" [lo, hi]"`` of an interval read from ``eval.json``, or nothing where there is none."""
-    if not isinstance(interval, list | tuple) or len(interval) != 2 or None in map(metric, interval):
-        return ""
-    return f" [{interval[0]:.2f}, {interval[1]:.2f}]"
+    bounds = interval_bounds(interval)
+    return "" if bounds is None else f" [{bounds[0]:.2f}, {bounds[1]:.2f}]"
 
 
 def summary_line(ev: dict[str, Any], plot: Path | None) -> str:

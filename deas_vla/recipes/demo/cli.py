@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from deas_vla.config import Command, command_line
-from deas_vla.diagnostics import fmt, fmt_interval, metric
+from deas_vla.diagnostics import fmt, fmt_interval, interval_bounds, metric
 from deas_vla.recipes.demo.config import DemoConfig
 from deas_vla.recipes.demo.diffusion import DOWN_DIMS
 from deas_vla.recipes.demo.stages import (
@@ -223,9 +223,10 @@ def demo_command(cfg: DemoConfig) -> str:
 
 def _verdict(interval: Any) -> str:
     """What an AUROC's 95% interval supports: above or below chance, or neither."""
-    if not isinstance(interval, list | tuple) or len(interval) != 2 or None in map(metric, interval):
+    bounds = interval_bounds(interval)
+    if bounds is None:
         return "undefined (one outcome only)"
-    lo, hi = interval
+    lo, hi = bounds
     if hi < 0.5:
         return "below chance"
     if lo > 0.5:
