@@ -46,6 +46,7 @@ from deas_vla.finetune.data import FrameSource, StepBatches, step_batch
 from deas_vla.finetune.frame_weights import FrameWeights, frame_weights
 from deas_vla.finetune.loop import finetune, run, update_step
 from deas_vla.finetune.policy import build_policy, supports_loss_weights
+from deas_vla.score import COMMANDS as SCORE_COMMANDS
 
 __all__ = [
     "COMMANDS",
@@ -66,15 +67,9 @@ __all__ = [
 ]
 
 
-def _score_commands() -> list[Command]:
-    from deas_vla.score import COMMANDS as SCORE_COMMANDS
-
-    return list(SCORE_COMMANDS)
-
-
 # `deas-vla score` and `deas-vla finetune`, registered together by deas_vla.cli
 COMMANDS = [
-    *_score_commands(),
+    *SCORE_COMMANDS,
     Command(
         "finetune",
         FinetuneConfig,

@@ -104,6 +104,7 @@ def dataset_weights(
         from deas_vla.critic import Critic
 
         critic_fp = critic_fingerprint(cfg.critic, Critic.from_pretrained(cfg.critic))
+    indexes = [dataset_index(ds) for ds in datasets]
     fingerprints: dict[tuple[int, str], dict] = {}
 
     def fingerprint_of(k: int, action_key: str) -> dict:
@@ -116,7 +117,7 @@ def dataset_weights(
                 success_key=None,
                 done_key=None,
             )
-            fingerprints[(k, action_key)] = dataset_fingerprint(r, dataset_index(datasets[k]))
+            fingerprints[(k, action_key)] = dataset_fingerprint(r, indexes[k])
         return fingerprints[(k, action_key)]
 
     def describe(fp: dict) -> str:
@@ -152,7 +153,7 @@ def dataset_weights(
             raise DeasError(
                 f"--scores {s.path} has {s.num_frames} rows, --dataset {cfg.dataset[k]} has {len(datasets[k])} frames"
             )
-        stale = scores_mismatch(s, cfg.dataset[k], dataset_index(datasets[k]))
+        stale = scores_mismatch(s, cfg.dataset[k], indexes[k])
         if stale:
             raise DeasError(
                 f"--scores {s.path} no longer matches --dataset {cfg.dataset[k]}: {stale}; score it again with "
@@ -167,7 +168,7 @@ def dataset_weights(
             w = np.full(len(ds), float(cfg.expert_weight))
             notes.append({"dataset": cfg.dataset[k], "scores": None, "weight": float(cfg.expert_weight)})
         else:
-            w = _aligned(scored_weights(cfg, s), s, dataset_index(ds), cfg.dataset[k])
+            w = _aligned(scored_weights(cfg, s), s, indexes[k], cfg.dataset[k])
             notes.append({"dataset": cfg.dataset[k], "scores": str(s.path), "mode": cfg.mode})
         weights.append(w)
     return weights, notes
