@@ -474,7 +474,8 @@ class RunFolder:
         self.close(failed=exc_type is not None)
 
     def close(self, failed: bool = False) -> None:
-        """Release the lock (removing ``.lock``); after a failure, remove ``out`` if this run made it and it is empty."""
+        """Release the lock (removing ``.lock``); after a failure, remove ``out`` if this run made it
+        and it is empty."""
         if self._lock is None:
             return
         self._lock.release()
@@ -509,7 +510,9 @@ class RunFolder:
         try:
             self.last = save_checkpoint(self.ckpt_root, step, tensors, state, keep=self.keep)
         except OSError as exc:
-            kept = f"the previous checkpoint {self.last} is intact" if self.last else "no earlier checkpoint exists"
+            kept = "no earlier checkpoint exists"
+            if self.last:
+                kept = f"the previous checkpoint {self.last} is intact"
             raise DeasError(
                 f"{self.ckpt_root}: cannot write the checkpoint of step {step} ({exc.strerror or exc}); {kept}: "
                 "free space and rerun with --resume"

@@ -356,16 +356,27 @@ class PolicyChunks:
             raise DeasError(f"--policy-chunks {path}: not a readable chunk table ({exc})") from exc
         frames, chunks = tensors.get("frames"), tensors.get("chunks")
         if frames is None or chunks is None:
-            raise DeasError(f"--policy-chunks {path}: needs tensors 'frames' and 'chunks', has {sorted(tensors)}")
+            raise DeasError(
+                f"--policy-chunks {path}: needs tensors 'frames' and 'chunks', has {sorted(tensors)}"
+            )
         if frames.dtype != torch.int64 or frames.ndim != 1:
-            raise DeasError(f"--policy-chunks {path}: 'frames' must be (N,) int64, got {tuple(frames.shape)} {frames.dtype}")
-        if chunks.dtype != torch.float32 or chunks.ndim != 4 or chunks.shape[0] != len(frames) or chunks.shape[1] < 1:
+            raise DeasError(
+                f"--policy-chunks {path}: 'frames' must be (N,) int64, got {tuple(frames.shape)} {frames.dtype}"
+            )
+        if (
+            chunks.dtype != torch.float32
+            or chunks.ndim != 4
+            or chunks.shape[0] != len(frames)
+            or chunks.shape[1] < 1
+        ):
             raise DeasError(
                 f"--policy-chunks {path}: 'chunks' must be ({len(frames)}, K >= 1, H, A) float32, "
                 f"got {tuple(chunks.shape)} {chunks.dtype}"
             )
         if array_digest(frames.numpy(), chunks.numpy()) != info["digest"]:
-            raise DeasError(f"--policy-chunks {path}: its tensors do not match its digest (edited or damaged)")
+            raise DeasError(
+                f"--policy-chunks {path}: its tensors do not match its digest (edited or damaged)"
+            )
         if not bool(torch.isfinite(chunks).all()):
             raise DeasError(f"--policy-chunks {path}: non-finite actions in 'chunks'")
         if len(frames) > 1 and not bool((frames[1:] > frames[:-1]).all()):

@@ -84,7 +84,9 @@ def test_qc_target_bootstraps_from_the_best_policy_chunk() -> None:
     assert y[1] == batch.chunk_return[1]  # a terminal chunk is not bootstrapped
     # the bootstrap is the max over chunks: adding a copy of the best chunk changes nothing
     best = q.min(0).values.argmax(-1)
-    _, _, boot2 = learner.policy_max_targets(batch, now, torch.cat([nxt, nxt[torch.arange(b), best][:, None]], 1))
+    _, _, boot2 = learner.policy_max_targets(
+        batch, now, torch.cat([nxt, nxt[torch.arange(b), best][:, None]], 1)
+    )
     torch.testing.assert_close(boot2, bootstrap)
     # V's target: the lower head of the best chunk at s_t
     q_now = critic.hl.to_value(critic.q_logits(batch.embedding, batch.state, now, net=learner.target_q))
@@ -165,7 +167,10 @@ def test_a_killed_qc_run_resumes_to_the_same_weights(tmp_path) -> None:
     assert critic.config.metadata["objective"] == "qc" and critic.config.metadata["qc_policy_chunks"] == K
     assert "expectile" not in critic.config.metadata  # QC's target does not use it
     saved = json.loads((tmp_path / "killed" / "train_config.json").read_text())
-    assert saved["bootstrap"] == "policy-max" and saved["policy_chunks_digest"] == PolicyChunks.read_info(table)["digest"]
+    assert (
+        saved["bootstrap"] == "policy-max"
+        and saved["policy_chunks_digest"] == PolicyChunks.read_info(table)["digest"]
+    )
 
 
 def test_qc_and_deas_differ_only_in_the_bootstrap(tmp_path) -> None:
@@ -174,10 +179,14 @@ def test_qc_and_deas_differ_only_in_the_bootstrap(tmp_path) -> None:
     r = _rollouts()
     table = _table(TrainConfig(**SMALL), r, tmp_path / "t.safetensors")
     qc = train_critic(_qc(tmp_path / "qc", table, steps=20), r)
-    deas = train_critic(TrainConfig(output=str(tmp_path / "deas"), **{**SMALL, "steps": 20, "save_every": 20}), r)
+    deas = train_critic(
+        TrainConfig(output=str(tmp_path / "deas"), **{**SMALL, "steps": 20, "save_every": 20}), r
+    )
     a, b = load_file(qc / "model.safetensors"), load_file(deas / "model.safetensors")
     assert a.keys() == b.keys()
-    assert torch.equal(a["embedding_mean"], b["embedding_mean"]) and torch.equal(a["state_std"], b["state_std"])
+    assert torch.equal(a["embedding_mean"], b["embedding_mean"]) and torch.equal(
+        a["state_std"], b["state_std"]
+    )
     assert not torch.equal(a["q.weights.0"], b["q.weights.0"])
 
 
@@ -253,7 +262,10 @@ def test_bootstrap_flags_are_one_line_errors_before_any_file(tmp_path, capsys) -
     base = ["train-critic", "--dataset", str(tmp_path), "--output", str(tmp_path / "o")]
     for flags, message in (
         (["--bootstrap", "policy-max"], "error: --bootstrap policy-max needs --policy-chunks"),
-        (["--policy-chunks", str(tmp_path / "t")], "error: --policy-chunks is read by --bootstrap policy-max only"),
+        (
+            ["--policy-chunks", str(tmp_path / "t")],
+            "error: --policy-chunks is read by --bootstrap policy-max only",
+        ),
         (
             ["--bootstrap", "policy-max", "--policy-chunks", str(tmp_path / "t")],
             f"error: --policy-chunks {tmp_path / 't'}: no such file",
@@ -272,7 +284,10 @@ def test_write_policy_chunks_covers_the_training_frames_and_is_reused(tmp_path) 
 
     data = write_synthetic_lerobot_v3(tmp_path / "data", 10, dim=2, max_steps=16)
     cfg = TrainConfig(
-        dataset=str(data), output=str(tmp_path / "qc"), embedding_key=None, state_key="observation.state",
+        dataset=str(data),
+        output=str(tmp_path / "qc"),
+        embedding_key=None,
+        state_key="observation.state",
         **{**SMALL, "steps": 10, "save_every": 10},
     )
     calls = []
@@ -280,16 +295,23 @@ def test_write_policy_chunks_covers_the_training_frames_and_is_reused(tmp_path) 
     def sample(obs: dict[str, np.ndarray], k: int) -> np.ndarray:
         state = obs["observation.state"]
         calls.append(len(state))
-        return np.repeat(np.tanh(state[:, :2])[:, None, None, :], 6, axis=2).repeat(k, axis=1).astype(np.float32)
+        return (
+            np.repeat(np.tanh(state[:, :2])[:, None, None, :], 6, axis=2).repeat(k, axis=1).astype(np.float32)
+        )
 
-    path = write_policy_chunks(cfg, sample, 2, tmp_path / "qc" / "policy_chunks.safetensors", policy_name="tanh")
+    path = write_policy_chunks(
+        cfg, sample, 2, tmp_path / "qc" / "policy_chunks.safetensors", policy_name="tanh"
+    )
     table = PolicyChunks.load(path)
     d = prepare_data(cfg)
     needed = torch.unique(torch.cat([d.train.rows, d.train.next_rows]))
     assert torch.equal(table.frames, needed) and table.chunks.shape == (len(needed), 2, 4, 2)
     assert table.info["policy"] == "tanh" and sum(calls) == len(needed)
     stamp = path.stat().st_mtime_ns
-    assert write_policy_chunks(cfg, sample, 2, path, policy_name="tanh") == path and path.stat().st_mtime_ns == stamp
+    assert (
+        write_policy_chunks(cfg, sample, 2, path, policy_name="tanh") == path
+        and path.stat().st_mtime_ns == stamp
+    )
     write_policy_chunks(cfg, sample, 3, path, policy_name="tanh")  # other settings: made again
     assert PolicyChunks.load(path).chunks.shape[1] == 3
     out = train_critic(dataclasses.replace(cfg, bootstrap="policy-max", policy_chunks=str(path)))
@@ -297,18 +319,22 @@ def test_write_policy_chunks_covers_the_training_frames_and_is_reused(tmp_path) 
 
 
 # ---- the lock and the seed (issue 31) ---------------------------------------------------------------
-def test_seed_out_of_range_is_one_error_before_any_file(tmp_path) -> None:
+def test_seed_out_of_range_is_one_error_before_any_file(tmp_path, capsys) -> None:
     from deas_vla.data.synthetic import write_synthetic_lerobot_v3
 
     data = write_synthetic_lerobot_v3(tmp_path / "data", 4, dim=2, max_steps=12)
-    for seed in ("-1", str(2**64)):
-        proc = subprocess.run(
-            [sys.executable, "-m", "deas_vla.cli", "train-critic", "--dataset", str(data),
-             "--output", str(tmp_path / "o"), "--seed", seed],
-            cwd=REPO, capture_output=True, text=True, timeout=120,
-        )
-        err = proc.stderr.strip().splitlines()
-        assert proc.returncode == 2 and err == [f"error: --seed must be in [0, 18446744073709550], got {seed}"]
+    args = ["train-critic", "--dataset", str(data), "--output", str(tmp_path / "o"), "--seed"]
+    proc = subprocess.run(  # the command as a user runs it (it used to end in a ValueError, leaving .lock)
+        [sys.executable, "-m", "deas_vla.cli", *args, "-1"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines() == ["error: --seed must be in [0, 18446744073709550], got -1"]
+    assert main([*args, str(2**64)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: --seed must be in [0, 18446744073709550], got {2**64}"
     assert not (tmp_path / "o").exists()
 
 

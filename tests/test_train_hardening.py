@@ -366,9 +366,13 @@ def test_run_folder_write_failures_name_the_intact_checkpoint(tmp_path, monkeypa
         _fail_writes(monkeypatch, lambda p: True)
         with pytest.raises(DeasError, match=r"checkpoint of step 2 \(No space left.*step-00000001 is intact"):
             run.save(2, {"model": {"w": torch.ones(1)}}, {"step": 2})
-        with pytest.raises(DeasError, match=r"cannot write the final policy \(No space left.*step-00000001 is intact"):
+        with pytest.raises(
+            DeasError, match=r"cannot write the final policy \(No space left.*step-00000001 is intact"
+        ):
             with run.writing("the final policy"):
-                checkpoint.atomic_save_safetensors({"w": torch.ones(1)}, tmp_path / "run" / "model.safetensors")
+                checkpoint.atomic_save_safetensors(
+                    {"w": torch.ones(1)}, tmp_path / "run" / "model.safetensors"
+                )
 
 
 def test_settings_newer_than_the_saved_file_take_their_defaults_on_resume(tmp_path, capsys) -> None:
