@@ -59,13 +59,10 @@ TIMEOUT_MS = 30_000
 class ServerProcess:
     """``deas-vla serve ...`` as a subprocess; ``port`` is read from its "serving ... :PORT" line."""
 
-    def __init__(self, args: list[str], cwd: Path = ROOT, cli: bool = False) -> None:
+    def __init__(self, args: list[str], cwd: Path = ROOT) -> None:
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-        entry = (
-            ["deas_vla.cli", "serve"] if cli else ["deas_vla.serve"]
-        )  # the second skips the other commands
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", *entry, *args],
+            [sys.executable, "-m", "deas_vla.serve", *args],  # skips building the other commands' parsers
             cwd=cwd,
             env=env,
             stdout=subprocess.PIPE,
@@ -418,43 +415,44 @@ def test_a_client_that_leaves_mid_request_does_not_wedge_the_server(n16_server):
 
 
 # ---- lifecycle ------------------------------------------------------------------------------------------
-def test_sigterm_stops_within_a_second_and_a_second_server_on_the_port_is_an_error(critic_dir):
-    first = _serve("tests.fixtures.gr00t_double:Gr00tN16Policy", critic_dir)
-    port = first.ready()
-    try:
-        second = ServerProcess(
-            [
-                "--protocol",
-                "gr00t",
-                "--policy",
-                "tests.fixtures.gr00t_double:Gr00tN16Policy",
-                "--critic",
-                str(critic_dir),
-                "--port",
-                str(port),
-            ],
-            cli=True,
-        )
-        code, err = second.finish(120)
-        assert (
-            code == 2 and f"error: cannot listen on tcp://127.0.0.1:{port}" in err and "another server" in err
-        )
-        assert err.count("error:") == 1 and "Traceback" not in err
-        c = Client(port, "msgpack-numpy")
-        assert c.call_endpoint("ping", requires_input=False)["status"] == "ok"  # the first one still serves
-        c.close()
-    finally:
-        start = time.monotonic()
-        first.proc.send_signal(signal.SIGTERM)
-        stopped = first.line("stopped", 5)
-        elapsed = time.monotonic() - start
+def test_a_second_server_on_the_port_is_an_error_and_sigterm_stops_within_a_second(n16_server, critic_dir):
+    """The last test on ``n16_server``: it ends it."""
+    port = n16_server.port
+    policy = "tests.fixtures.gr00t_double:Gr00tN16Policy"
+    second = ServerProcess(
+        ["--protocol", "gr00t", "--policy", policy, "--critic", str(critic_dir), "--port", str(port)]
+    )
+    code, err = second.finish(120)
+    assert code == 2 and f"error: cannot listen on tcp://127.0.0.1:{port}" in err and "another server" in err
+    assert err.count("error:") == 1 and "Traceback" not in err
+    c = Client(port, "msgpack-numpy")
+    assert c.call_endpoint("ping", requires_input=False)["status"] == "ok"  # the first one still serves
+    c.close()
+    start = time.monotonic()
+    n16_server.proc.send_signal(signal.SIGTERM)
+    stopped = n16_server.line("stopped", 5)
+    elapsed = time.monotonic() - start
     context = zmq.Context()
     probe = context.socket(zmq.REP)
     probe.bind(f"tcp://127.0.0.1:{port}")  # the port is free again
     probe.close()
     context.term()
     assert elapsed < 1.0, elapsed
-    assert stopped.startswith("stopped after 1 request") and first.proc.wait(30) == 0
+    assert stopped.startswith("stopped after") and n16_server.proc.wait(30) == 0
+
+
+def test_serve_is_a_deas_vla_command():
+    import importlib
+
+    from deas_vla import cli
+
+    names = [
+        c.name
+        for m in cli._MODULES
+        if m.startswith("deas_vla.serve")
+        for c in importlib.import_module(m).COMMANDS
+    ]
+    assert names == ["serve"]
 
 
 def test_critic_that_does_not_fit_the_policy_is_one_error(tmp_path):

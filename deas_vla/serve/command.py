@@ -122,13 +122,16 @@ def serve_gr00t(cfg: ServeConfig, stop: threading.Event) -> int:
         cfg.host, 5555 if cfg.port is None else cfg.port, limits
     )  # a taken port fails first
     try:
-        return _serve_gr00t(cfg, stop, limits, sock, port)
+        requests = _serve_gr00t(cfg, stop, limits, sock, port)
     finally:
         sock.close()
-        ctx.term()
+        ctx.term()  # returns once the listening socket is gone
+    print(f"stopped after {requests} request(s)", flush=True)
+    return 0
 
 
 def _serve_gr00t(cfg: ServeConfig, stop: threading.Event, limits: Any, sock: Any, port: int) -> int:
+    """Load, serve on ``sock`` until ``stop``; returns the number of requests answered."""
     from deas_vla.critic import Critic
     from deas_vla.sampler import ValueGuidedSampler
     from deas_vla.serve.gr00t import Gr00tService, connect_upstream, is_address, load_policy, serve_forever
@@ -167,8 +170,7 @@ def _serve_gr00t(cfg: ServeConfig, stop: threading.Event, limits: Any, sock: Any
     finally:
         if upstream is not None:
             upstream.close()
-    print(f"stopped after {service.requests} request(s)", flush=True)
-    return 0
+    return service.requests
 
 
 def run(cfg: ServeConfig) -> int:
