@@ -16,6 +16,7 @@ from typing import Any
 from deas_vla.config import option
 from deas_vla.errors import DeasError
 from deas_vla.recipes.demo.diffusion import HORIZON_MULTIPLE
+from deas_vla.recipes.demo.rounds import ROUND_METHODS
 from deas_vla.recipes.demo.stages import CRITICS, STAGES, finetuned_policies, stage_settings
 from deas_vla.recipes.methods import ACTOR, ALIASES, METHODS, Method, select_methods
 from deas_vla.recipes.parallel import ExecutorOptions
@@ -41,7 +42,6 @@ DEFAULT_METHODS = {
     ),
     "pixels": ("base", "deas-base", "iql-h1"),
 }
-ROUND_ONLY = ("finetuned", "finetuned-deas")
 
 
 #: ``--quick``: minutes on 2 CPU cores
@@ -101,7 +101,7 @@ class DemoConfig(ExecutorOptions):
     output: str = option("runs/demo", help="output folder")
     methods: tuple[str, ...] = option(
         (),
-        help=f"methods to evaluate, comma-separated, from: {', '.join(m for m in METHODS if m not in ROUND_ONLY)} "
+        help=f"methods to evaluate, comma-separated, from: {', '.join(m for m in METHODS if m not in ROUND_METHODS)} "
         "(base is always evaluated; default: every method of the setting)",
     )
     observation: str = option(
@@ -189,11 +189,11 @@ class DemoConfig(ExecutorOptions):
         if self.round_mode not in ROUND_MODES:
             raise DeasError(f"--round-mode must be one of {', '.join(ROUND_MODES)}, got {self.round_mode!r}")
         given = [_alias(n) for n in self.methods if n.strip()]
-        round_only = [n for n in given if n in ROUND_ONLY]
+        round_only = [n for n in given if n in ROUND_METHODS]
         if round_only:
             raise DeasError(
                 f"--methods {','.join(round_only)}: evaluated by --rounds only; valid: "
-                + ", ".join(m for m in METHODS if m not in ROUND_ONLY)
+                + ", ".join(m for m in METHODS if m not in ROUND_METHODS)
             )
         setting = "pixels" if pixels else self.policy
         chosen = select_methods(given or DEFAULT_METHODS[setting])
@@ -207,7 +207,7 @@ class DemoConfig(ExecutorOptions):
                 valid = [
                     m.name
                     for m in METHODS.values()
-                    if m.policy not in finetuned_policies() and m.critic != "qc" and m.name not in ROUND_ONLY
+                    if m.policy not in finetuned_policies() and m.critic != "qc" and m.name not in ROUND_METHODS
                 ]
                 raise DeasError(
                     f"--methods {','.join(bad)}: not in the pixel setting (its critics are trained on the base "

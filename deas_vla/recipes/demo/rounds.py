@@ -29,13 +29,21 @@ import json
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from deas_vla.recipes.stats import MethodResult
 
-ROUND_METHODS = ("finetuned", "finetuned-deas")
+if TYPE_CHECKING:
+    from deas_vla.recipes.demo.config import DemoConfig
+    from deas_vla.recipes.demo.workbench import BenchSpec
+    from deas_vla.recipes.robosuite_env import RobosuiteEnv
+    from deas_vla.recipes.stage_cache import StageTimer
+
+#: the methods of rounds >= 2 and how the rounds' table and plot name them
+ROUND_LABELS = {"finetuned": "fine-tuned alone (1x)", "finetuned-deas": "fine-tuned + DEAS best-of-N (Nx)"}
+ROUND_METHODS = tuple(ROUND_LABELS)
 
 
 def one_x_methods() -> list[str]:
@@ -46,7 +54,7 @@ def one_x_methods() -> list[str]:
     return [m.name for m in METHODS.values() if m.selection == "none" and m.name not in ROUND_METHODS]
 
 
-def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[MethodResult], bool]:
+def _evaluate(cfg: DemoConfig, spec: BenchSpec, eval_seeds: Sequence[int]) -> tuple[list[MethodResult], bool]:
     """``spec.methods`` on ``eval_seeds`` through the run's evaluation cache; whether all were reused."""
     from deas_vla.recipes.demo.eval_cache import CACHE_DIR, evaluate_cached
     from deas_vla.recipes.demo.workbench import build_workbench
@@ -65,7 +73,7 @@ def _evaluate(cfg: Any, spec: Any, eval_seeds: Sequence[int]) -> tuple[list[Meth
     return results, len(reused) == len(results)
 
 
-def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
+def choose_first_policy(cfg: DemoConfig, timer: StageTimer) -> tuple[str, list[MethodResult]]:
     """Round 1's best 1x-cost policy by success on ``eval_episodes`` dev seeds (ties: table order)."""
     from deas_vla.recipes.demo.workbench import bench_spec
     from deas_vla.recipes.robosuite_env import seeds
@@ -80,7 +88,11 @@ def choose_first_policy(cfg: Any, timer: Any) -> tuple[str, list[MethodResult]]:
 
 
 def run_rounds(
-    cfg: Any, env: Any, timer: Any, round1: Sequence[MethodResult], eval_seeds: Sequence[int]
+    cfg: DemoConfig,
+    env: RobosuiteEnv,
+    timer: StageTimer,
+    round1: Sequence[MethodResult],
+    eval_seeds: Sequence[int],
 ) -> dict[str, Any]:
     """Rounds 1..K after round 1's stages and evaluation (``round1``); see the module docstring."""
     from deas_vla.recipes.demo.diffusion import TRAIN_INFO, train_policy
@@ -232,7 +244,8 @@ def summary_table(rounds: Sequence[dict[str, Any]]) -> str:
     """One line per round: the fine-tuned policy alone and guided, with intervals and McNemar p vs base."""
     from deas_vla.recipes.stats import comparisons, format_p
 
-    header = f"{'round':>5}  {'fine-tuned alone (1x)':>30}  {'fine-tuned + DEAS best-of-N (Nx)':>34}"
+    alone, guided = ROUND_LABELS.values()
+    header = f"{'round':>5}  {alone:>30}  {guided:>34}"
     lines = [header, "-" * len(header)]
     for info in rounds:
         res = {r.name: r for r in info["results"]}
@@ -254,8 +267,7 @@ def plot_rounds(rounds: Sequence[dict[str, Any]], path: Path, title: str) -> Pat
     plt = _plt()
     fig, ax = plt.subplots(figsize=(6, 4))
     x = np.array([info["round"] for info in rounds])
-    labels = {"finetuned": "fine-tuned alone (1x)", "finetuned-deas": "fine-tuned + DEAS best-of-N (Nx)"}
-    for (name, label), color in zip(labels.items(), ("tab:blue", "tab:green"), strict=True):
+    for (name, label), color in zip(ROUND_LABELS.items(), ("tab:blue", "tab:green"), strict=True):
         rs = [next(r for r in info["results"] if r.name == name) for info in rounds]
         rate = np.array([r.rate for r in rs])
         ci = np.array([r.interval for r in rs])
