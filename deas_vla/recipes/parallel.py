@@ -27,7 +27,7 @@ API for a recipe (the demo does exactly this; RoboCasa wires it the same way)::
                   episode_source=episode_source(cfg, make_env, runner, workers=cfg.workers))
 
 ``build_workbench(cfg) -> Workbench`` runs in every worker. ``episode_source`` returns ``None``
-for the local executor (``collect`` runs the episodes itself, as before) and, for Ray, a function
+for the local executor (``collect`` runs the episodes itself, in this process) and, for Ray, a function
 ``seeds -> iterator of Episode`` in seed order: the episodes run on Ray workers (``make_env()``
 and a pickled copy of the policy, reseeded per episode, as ``collect`` does) and ``collect``
 writes the LeRobot dataset from the driver (one writer), so resume-after-interrupt is unchanged.

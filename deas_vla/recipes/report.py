@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from deas_vla.diagnostics import fmt, fmt_interval, ranking
+from deas_vla.diagnostics import V_STEPS, fmt, fmt_interval, ranking
 from deas_vla.recipes.stats import MethodResult, comparisons, detectable_difference, format_p, paired_against
 
 
@@ -231,10 +231,11 @@ def detectable_vs_reference(
 
 
 def value_auroc_by_step(
-    traces: Sequence[np.ndarray], successes: Sequence[bool], steps: Sequence[int] = (0, 16, 32, 48)
-) -> dict[int, dict[str, float]]:
-    """How well ``V(s_t)`` predicts each episode's eventual success, at a few steps ``t`` (episodes
-    that already ended before ``t`` are left out): ``{t: {"auroc", "interval", "episodes",
+    traces: Sequence[np.ndarray], successes: Sequence[bool], steps: Sequence[int] = V_STEPS
+) -> dict[int, dict[str, Any]]:
+    """How well ``V(s_t)`` predicts each episode's eventual success, at the steps ``t`` of ``steps``
+    (``traces``: one ``(T_e,)`` V trace per episode; episodes that already ended before ``t`` are
+    left out): ``{t: {"auroc", "interval", "episodes",
     "successes"}}`` (:func:`deas_vla.diagnostics.ranking`)."""
     out: dict[int, dict[str, Any]] = {}
     for t in steps:
