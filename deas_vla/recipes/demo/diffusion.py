@@ -33,8 +33,9 @@ HORIZON_MULTIPLE = 2 ** len(DOWN_DIMS)
 
 def tiny_diffusion_config(horizon: int = 16, lr: float = 1e-3, warmup: int = 50, **fields: Any) -> Any:
     """The small LeRobot ``DiffusionConfig`` of the demo and the benchmarks: DDIM 10 steps, U-Net
-    32/64/128, one observation step, the whole chunk of ``horizon`` executed. ``fields`` are more ``DiffusionConfig`` fields (e.g. ``input_features``;
-    left out, LeRobot takes the features from the dataset)."""
+    :data:`DOWN_DIMS`, one observation step, the whole chunk of ``horizon`` executed. ``fields``
+    are more ``DiffusionConfig`` fields (e.g. ``input_features``; left out, LeRobot takes the
+    features from the dataset)."""
     cfg_mod = require(
         "lerobot.policies.diffusion.configuration_diffusion", "lerobot", "the diffusion base policy"
     )
@@ -122,7 +123,7 @@ def train_policy(
     (``policy``) or a fresh config (``policy_config``) on the mixed ``datasets``; frames of a
     dataset without ``scores`` weigh 1. A finished folder (``train_info.json``) is returned as it
     is; an interrupted one resumes from its newest checkpoint. Returns the LeRobot checkpoint folder."""
-    from deas_vla.finetune import FinetuneConfig, finetune
+    from deas_vla.finetune import CONFIG_FILE, WEIGHTS_FILE, FinetuneConfig, finetune
 
     out = Path(output)
     if (out / TRAIN_INFO).is_file():
@@ -141,11 +142,11 @@ def train_policy(
         save_every=max(100, steps // 4),
         log_every=max(1, min(50, steps)),
         output=str(out),
-        resume=(out / "finetune_config.json").is_file(),
+        resume=(out / CONFIG_FILE).is_file(),
         progress=progress,
     )
     finetune(cfg)
-    weights = json.loads((out / "weights.json").read_text())
+    weights = json.loads((out / WEIGHTS_FILE).read_text())
     info = {
         "datasets": [str(d) for d in datasets],
         "scores": [str(s) for s in scores],
