@@ -105,7 +105,7 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
         rounds_out = run_rounds(cfg, run.env, timer, results, eval_seeds)
 
     heldout = {name: read_heldout(critic_dir(cfg, name)) for name in cfg.critics_needed()}
-    meta = report_meta(run, command, eval_seeds, timer.total())
+    meta = report_meta(run, command, eval_seeds, timer.total(), heldout)
     notes = _diagnostic_notes(results, heldout)
     paths = write_report(run.dir, results, meta, traces, trace_success, notes)
     table = format_table(results, title=meta["title"])
@@ -128,9 +128,9 @@ def read_heldout(folder: Path) -> dict[str, Any]:
     )
 
 
-def critic_line(run: DemoRun, name: str) -> str:
+def critic_line(run: DemoRun, name: str, heldout: dict[str, Any]) -> str:
     """What the report says of the critic kind ``name``: the settings it was trained with, read
-    from its ``train_config.json``."""
+    from its ``train_config.json`` (the reward as its held-out diagnostics ``heldout`` name it)."""
     from deas_vla.recipes.stage_cache import read_json
 
     cfg, kind = run.cfg, CRITICS[name]
@@ -153,7 +153,7 @@ def critic_line(run: DemoRun, name: str) -> str:
         if cfg.pixels
         else "the object poses (observation.environment_state)"
     )
-    reward = str(read_heldout(folder).get("reward") or tc["reward"]).split(":")[0]
+    reward = str(heldout.get("reward") or tc["reward"]).split(":")[0]
     horizon = f" H={tc['horizon']}" if kind.chunk else ""
     return (
         f"{kind.label}{horizon} on {critic_input}, gamma1={tc['gamma1']}, gamma2={tc['gamma2']}, "
@@ -161,8 +161,15 @@ def critic_line(run: DemoRun, name: str) -> str:
     )
 
 
-def report_meta(run: DemoRun, command: str, eval_seeds: list[int], timings: dict[str, str]) -> dict[str, str]:
-    """The report's header lines, from the settings and what the stages made."""
+def report_meta(
+    run: DemoRun,
+    command: str,
+    eval_seeds: list[int],
+    timings: dict[str, str],
+    heldout: dict[str, dict[str, Any]],
+) -> dict[str, str]:
+    """The report's header lines, from the settings, what the stages made and each critic's
+    held-out diagnostics (``heldout``, by critic kind)."""
     cfg, env = run.cfg, run.env
     col = run.made["rollouts"]
     observed = (
@@ -180,7 +187,7 @@ def report_meta(run: DemoRun, command: str, eval_seeds: list[int], timings: dict
         f"the policy sees {observed}",
         "data": f"{cfg.episodes} rollouts of the base policy on collection seeds, success rate "
         f"{col.success_rate:.1%}",
-        "critic": "; ".join(critic_line(run, c) for c in cfg.critics_needed()) or "none",
+        "critic": "; ".join(critic_line(run, c, heldout[c]) for c in cfg.critics_needed()) or "none",
         "methods": "; ".join(f"{m.name} ({m.cost(cfg.n)}x): {m.description}" for m in methods),
         "selection": f"N={cfg.n} candidates per decision; softmax temperature {cfg.temperature}; whole chunk "
         f"executed; the RL methods' actor: {cfg.actor_name()}",
