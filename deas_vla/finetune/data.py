@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -191,7 +192,7 @@ class StepBatches(torch.utils.data.Sampler):
     def __len__(self) -> int:
         return max(self.steps - self.start, 0)
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[list[int]]:
         for step in range(self.start, self.steps):
             yield step_batch(self.cdf, self.batch_size, self.seed, step).tolist()
 
