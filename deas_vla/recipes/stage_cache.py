@@ -108,5 +108,6 @@ class StageTimer:
         self.done(name, t0, reused)
 
     def total(self) -> dict[str, str]:
+        """Every stage's time so far plus this run's total, as the report prints them."""
         self.timings["total (this run)"] = f"{time.perf_counter() - self.t_all:.0f} s"
         return self.timings

@@ -190,6 +190,7 @@ class DiffusionChunkPolicy:
         self.adapter.reset()
 
     def __call__(self, obs: dict[str, Any], n: int = 1, generator: Any = None) -> np.ndarray:
+        """``(n, H, A)`` chunks for one observation (an env observation, or a LeRobot batch of one)."""
         batch = obs if _is_batched(obs) else lerobot_policy_batch(obs)
         chunks = self.adapter.sample_chunks(batch, n, generator or self.generator)
         return chunks[0].numpy()
