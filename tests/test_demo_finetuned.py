@@ -68,7 +68,9 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     scores = read_scores(run / "scores")
     assert scores.num_frames == load_rollouts(run / "rollouts").num_frames
     # the QC critic's policy chunks come from the actor (bc-all)
-    assert json.loads((run / "critic_qc" / "policy_chunks.json").read_text())["frames"] > 0
+    from deas_vla.train import PolicyChunks
+
+    assert PolicyChunks.read_info(run / "critic_qc" / "policy_chunks.safetensors")["frames"] > 0
     rec = json.loads((run / "results.json").read_text())
     assert [(r["method"], r["inference_cost"]) for r in rec["results"]] == [
         ("base", 1),

@@ -1,22 +1,19 @@
-"""The evaluated-method table, its statistics (McNemar on known counts), the QC critic's target, and
+"""The evaluated-method table, its statistics (McNemar on known counts), the QC critic's chunk table, and
 the demo's ``--methods`` / ``--rounds`` / ``--observation`` on real robosuite and lerobot."""
 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 pytest.importorskip("robosuite")
 pytest.importorskip("lerobot")
 pytestmark = [pytest.mark.sim, pytest.mark.lerobot]
 
 from deas_vla.critic import Critic, CriticConfig  # noqa: E402
-from deas_vla.data.chunks import ChunkBatch  # noqa: E402
 from deas_vla.errors import DeasError  # noqa: E402
 from deas_vla.recipes.methods import (  # noqa: E402
     ACTOR,
@@ -27,7 +24,7 @@ from deas_vla.recipes.methods import (  # noqa: E402
     build_runner,
     select_methods,
 )
-from deas_vla.recipes.qc import QCLearner, policy_chunk_table, sampler_for  # noqa: E402
+from deas_vla.recipes.qc import policy_chunk_table, sampler_for  # noqa: E402
 from deas_vla.recipes.robosuite_env import ENV_STATE_KEY, STATE_KEY  # noqa: E402
 from deas_vla.recipes.stats import MethodResult, comparisons, discordant, mcnemar_exact, mcnemar_p  # noqa: E402
 
@@ -144,47 +141,7 @@ def test_build_runner_from_the_table() -> None:
         build_runner(Method("x", "x", policy="bc-all"), inputs)
 
 
-# ---- the QC critic ----------------------------------------------------------------------------------
-def _batch(b: int, terminal: list[bool]) -> ChunkBatch:
-    g = torch.Generator().manual_seed(0)
-    return ChunkBatch(
-        embedding=torch.randn(b, 10, generator=g),
-        state=torch.randn(b, 9, generator=g),
-        chunks=torch.randn(b, 16, 7, generator=g),
-        chunk_return=torch.linspace(-3, -1, b),
-        discount=torch.tensor([0.0 if t else 0.99**16 for t in terminal]),
-        next_embedding=torch.randn(b, 10, generator=g),
-        next_state=torch.randn(b, 9, generator=g),
-    )
-
-
-def test_qc_target_bootstraps_from_the_best_policy_chunk() -> None:
-    torch.manual_seed(0)
-    critic = _critic(width=32)
-    learner = QCLearner(critic)
-    b, k = 5, 3
-    batch = _batch(b, [False, True, False, False, False])
-    now, nxt = torch.randn(b, k, 16, 7), torch.randn(b, k, 16, 7)
-    y, bootstrap, v_probs = learner.targets(batch, now, nxt)
-    # by hand: lower target head per policy chunk at s_{t+H}, then the best chunk
-    q = critic.hl.to_value(critic.q_logits(batch.next_embedding, batch.next_state, nxt, net=learner.target_q))
-    expected = q.min(0).values.max(-1).values
-    torch.testing.assert_close(bootstrap, expected)
-    torch.testing.assert_close(y, batch.chunk_return + batch.discount * expected)
-    assert y[1] == batch.chunk_return[1]  # a terminal chunk is not bootstrapped
-    # the bootstrap is the max over chunks: adding a better chunk can only raise it
-    best = q.min(0).values.argmax(-1)
-    y2, boot2, _ = learner.targets(batch, now, torch.cat([nxt, nxt[torch.arange(b), best][:, None]], 1))
-    torch.testing.assert_close(boot2, bootstrap)
-    assert v_probs.shape == (b, critic.config.num_bins) and torch.allclose(v_probs.sum(-1), torch.ones(b))
-    # one optimiser step moves Q; the target network does not learn by gradient
-    loss, stats = learner(batch, now, nxt)
-    loss.backward()
-    assert all(p.grad is None for p in learner.target_q.parameters())
-    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in critic.q.parameters())
-    assert math.isfinite(float(stats["value/bootstrap_max_q"]))
-
-
+# ---- the QC critic's chunk table (its target: tests/test_qc_trainer.py) ---------------------------
 def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
     from deas_vla.recipes.scripted import ScriptedPolicy
 
