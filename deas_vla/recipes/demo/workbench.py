@@ -8,7 +8,7 @@ Shared by the demo and its rounds (:mod:`deas_vla.recipes.demo.rounds`).
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -33,7 +33,6 @@ class BenchSpec:
     n: int
     temperature: float
     trace: bool = True
-    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def policy_handle(source: str, task: str, seed: int) -> Any:
