@@ -56,7 +56,7 @@ test-full: $(VENV)/.installed
 test-core: $(CORE_VENV)/.installed
 	$(CORE_VENV)/bin/python -c "import sys, deas_vla; heavy = {'lerobot', 'robosuite', 'transformers', 'mujoco'} & set(sys.modules); assert not heavy, heavy"
 	$(CORE_VENV)/bin/python -m pytest -q -n $(PYTEST_WORKERS) tests/test_hlgauss.py tests/test_critic.py tests/test_rewards_chunks.py tests/test_train.py \
-		tests/test_objective.py tests/test_train_hardening.py tests/test_cli.py $(PYTEST_ARGS)
+		tests/test_objective.py tests/test_train_hardening.py tests/test_qc_trainer.py tests/test_cli.py $(PYTEST_ARGS)
 
 lint: $(VENV)/.installed
 	$(VENV)/bin/ruff check .
