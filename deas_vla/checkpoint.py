@@ -153,6 +153,26 @@ def optimizer_from_tensors(
 
 
 # ---- training checkpoints -------------------------------------------------------------------------
+def _unshared(tensors: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``tensors`` as safetensors takes them: contiguous, on the CPU, no two names on one storage.
+
+    safetensors refuses tensors that share memory, which tied weights do (GR00T's and other VLMs'
+    ``lm_head`` is their token embedding): each later name on a storage already seen gets a copy.
+    Loading the copy back into a tied module sets the one parameter twice to the same values.
+    """
+    seen: set[int] = set()
+    out: dict[str, torch.Tensor] = {}
+    for name, tensor in tensors.items():
+        t = tensor.detach().contiguous().cpu()
+        if t.numel():
+            ptr = t.untyped_storage().data_ptr()
+            if ptr in seen:
+                t = t.clone()
+            seen.add(ptr)
+        out[name] = t
+    return out
+
+
 def save_checkpoint(
     root: str | os.PathLike,
     step: int,
@@ -172,9 +192,7 @@ def save_checkpoint(
         _honour_umask(tmp, directory=True)
         for stem, tdict in tensors.items():
             with os_errors(tmp / f"{stem}.safetensors"):
-                save_file(
-                    {k: v.detach().contiguous().cpu() for k, v in tdict.items()}, str(tmp / f"{stem}.safetensors")
-                )
+                save_file(_unshared(tdict), str(tmp / f"{stem}.safetensors"))
             _honour_umask(tmp / f"{stem}.safetensors")  # after the write: safetensors creates it 0600
         (tmp / "state.json").write_text(json_dumps(state, indent=2, sort_keys=True))
         for f in tmp.iterdir():

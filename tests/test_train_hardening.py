@@ -388,3 +388,20 @@ def test_settings_newer_than_the_saved_file_take_their_defaults_on_resume(tmp_pa
     shutil.rmtree(out / "checkpoints")
     train_critic(_cfg(out, steps=20, resume=True, q_hidden=(8,)), _data())
     assert Critic.from_pretrained(out).config.q_hidden == (8,)
+
+
+def test_a_checkpoint_with_tied_weights_saves_and_loads_back(tmp_path):
+    from safetensors.torch import load_file
+
+    from deas_vla.checkpoint import save_checkpoint
+
+    tied = torch.nn.Linear(3, 4)
+    model = torch.nn.ModuleDict({"embed": tied, "head": torch.nn.Linear(3, 4)})
+    model["head"].weight = tied.weight  # an lm_head tied to its embedding, as VLM backbones do
+    final = save_checkpoint(tmp_path, 1, {"model": model.state_dict()}, {"step": 1})
+    loaded = load_file(str(final / "model.safetensors"))
+    assert torch.equal(loaded["embed.weight"], loaded["head.weight"])
+    other = torch.nn.ModuleDict({"embed": torch.nn.Linear(3, 4), "head": torch.nn.Linear(3, 4)})
+    other["head"].weight = other["embed"].weight
+    other.load_state_dict(loaded)
+    assert torch.equal(other["head"].weight, tied.weight) and other["head"].weight is other["embed"].weight
