@@ -384,3 +384,25 @@ def test_critic_embedding_from_another_backbone(groot, pipeline, tmp_path):
     critic = Critic.from_pretrained(pipeline["critic"])
     with pytest.raises(DeasError, match=r"embedding mismatch: .*weights"):
         ValueGuidedSampler(other, critic, n=2, preprocessor=pre, postprocessor=post)
+
+
+def test_finetune_trains_and_checkpoints_a_groot_policy(groot, pipeline, tmp_path):
+    """AWR fine-tuning of the GR00T checkpoint on its scored rollouts: its tied backbone weights
+    (the Qwen lm_head on the token embedding) checkpoint, the steps resume, and the result loads back
+    as a GR00T policy whose weights moved."""
+    from lerobot.policies.groot.modeling_groot import GrootPolicy
+    from safetensors.torch import load_file
+
+    out = tmp_path / "finetuned"
+    argv = ["finetune", "--policy", str(groot["ckpt"]), "--dataset", str(pipeline["data"])]
+    argv += ["--scores", str(pipeline["root"] / "scores"), "--mode", "awr", "--batch-size", "4"]
+    argv += ["--save-every", "1", "--device", "cpu", "--no-progress", "--output", str(out)]
+    assert cli.main([*argv, "--steps", "1"]) == 0
+    assert cli.main([*argv, "--steps", "2", "--resume"]) == 0
+    assert sorted(p.name for p in (out / "checkpoints").iterdir())[-1] == "step-00000002"
+    tuned = GrootPolicy.from_pretrained(out)
+    before = load_file(str(groot["ckpt"] / "model.safetensors"))
+    after = load_file(str(out / "model.safetensors"))
+    assert before.keys() == after.keys()
+    assert any(not torch.equal(before[k], after[k]) for k in before)
+    assert tuned.config.type == "groot"
