@@ -33,6 +33,7 @@ Per family (chosen by ``policy.name``):
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -407,14 +408,39 @@ class _Prefix:
     state: torch.Tensor | None
 
 
-class FlowMatchingVLAAdapter(LeRobotAdapter):
+class SharedPrefixAdapter(LeRobotAdapter):
+    """A policy whose backbone can run once for all ``N`` candidates (``shared_prefix``); the same pass
+    gives the embedding, so :meth:`sample_and_embed` costs one backbone call."""
+
+    def __init__(self, policy: Any, shared_prefix: bool = True, **kwargs: Any) -> None:
+        super().__init__(policy, **kwargs)
+        self.shared_prefix = shared_prefix
+
+    @abstractmethod
+    def _sample(
+        self, obs: Any, n: int, generator: torch.Generator | None, want_embedding: bool
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``(B, N, H, A)`` candidates and, if ``want_embedding``, the ``(B, D)`` embedding."""
+
+    @torch.no_grad()
+    def sample_chunks(self, obs: Any, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        return self._sample(obs, n, generator, want_embedding=False)[0]
+
+    @torch.no_grad()
+    def sample_and_embed(
+        self, obs: Any, n: int, generator: torch.Generator | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        chunks, embedding = self._sample(obs, n, generator, want_embedding=True)
+        return chunks, embedding
+
+
+class FlowMatchingVLAAdapter(SharedPrefixAdapter):
     """SmolVLA / pi0 / pi05: the VLM prefix once, its KV cache repeated for ``N`` denoising runs."""
 
     needs_task = True
 
     def __init__(self, policy: Any, shared_prefix: bool = True, **kwargs: Any) -> None:
-        super().__init__(policy, **kwargs)
-        self.shared_prefix = shared_prefix
+        super().__init__(policy, shared_prefix=shared_prefix, **kwargs)
         if policy.name == "smolvla" and not policy.config.use_cache:
             self.shared_prefix = False  # SmolVLA without a cache recomputes the prefix at every step
 
@@ -501,17 +527,6 @@ class FlowMatchingVLAAdapter(LeRobotAdapter):
         if self.policy.name == "smolvla" and self.policy.config.adapt_to_pi_aloha:
             actions = self.policy._pi_aloha_encode_actions(actions)
         return self._postprocess(actions, b, n), embedding
-
-    @torch.no_grad()
-    def sample_chunks(self, obs: Any, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self._sample(obs, n, generator, want_embedding=False)[0]
-
-    @torch.no_grad()
-    def sample_and_embed(
-        self, obs: Any, n: int, generator: torch.Generator | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        chunks, embedding = self._sample(obs, n, generator, want_embedding=True)
-        return chunks, embedding
 
     @torch.no_grad()
     def embed(self, obs: Any) -> torch.Tensor:

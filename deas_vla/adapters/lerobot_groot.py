@@ -34,7 +34,7 @@ from typing import Any
 import torch
 
 from deas_vla.adapters.base import repeat_batch, seeded_global_rng, weights_digest
-from deas_vla.adapters.lerobot import LeRobotAdapter
+from deas_vla.adapters.lerobot import SharedPrefixAdapter
 from deas_vla.errors import DeasError, require
 from deas_vla.pooling import masked_mean
 
@@ -65,14 +65,13 @@ def _steps(pipeline: Any, registry_name: str) -> list[Any]:
     ]
 
 
-class GrootAdapter(LeRobotAdapter):
+class GrootAdapter(SharedPrefixAdapter):
     """LeRobot GR00T N1.7: backbone once, the action head on ``N`` repeated feature rows."""
 
     needs_task = True
 
     def __init__(self, policy: Any, shared_prefix: bool = True, **kwargs: Any) -> None:
-        super().__init__(policy, **kwargs)
-        self.shared_prefix = shared_prefix
+        super().__init__(policy, shared_prefix=shared_prefix, **kwargs)
         model = policy._groot_model
         full = torch.empty(1, int(model.config.action_horizon), 0)
         self.chunk_size = int(policy._resolve_prediction_horizon(full))
@@ -246,17 +245,6 @@ class GrootAdapter(LeRobotAdapter):
         prefix = self._prefix(batch)
         chunks = self._postprocess(self._head(prefix, n, generator), b, n)
         return chunks, (self._embedding(batch, prefix, b) if want_embedding else None)
-
-    @torch.no_grad()
-    def sample_chunks(self, obs: Any, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
-        return self._sample(obs, n, generator, want_embedding=False)[0]
-
-    @torch.no_grad()
-    def sample_and_embed(
-        self, obs: Any, n: int, generator: torch.Generator | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        chunks, embedding = self._sample(obs, n, generator, want_embedding=True)
-        return chunks, embedding
 
     @torch.no_grad()
     def embed(self, obs: Any) -> torch.Tensor:
