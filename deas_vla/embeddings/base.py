@@ -125,6 +125,23 @@ def as_uint8_images(value: Any, key: str) -> torch.Tensor:
     return (x.float() * 255.0).round().clamp(0, 255).to(torch.uint8).contiguous()
 
 
+def check_images(
+    images: Mapping[str, torch.Tensor], keys: Sequence[str], batch: int, encoder: str, rgb: bool = False
+) -> None:
+    """Every camera of ``keys`` is in ``images`` as ``(batch, C, H, W)`` uint8, with ``C`` 3 or 1 (grey)
+    if ``rgb``; ``encoder`` names the encoder in the error."""
+    missing = [k for k in keys if k not in images]
+    if missing:
+        raise DeasError(f"the {encoder} encoder needs camera(s) {missing}; got {sorted(images)}")
+    for k in keys:
+        x = images[k]
+        if x.ndim != 4 or x.shape[0] != batch or x.dtype != torch.uint8 or (rgb and x.shape[1] not in (1, 3)):
+            raise DeasError(
+                f"camera '{k}': expected ({batch}, {3 if rgb else 'C'}, H, W) uint8 for {batch} tasks, "
+                f"got {tuple(x.shape)} {x.dtype}"
+            )
+
+
 def task_list(task: Any, batch: int) -> list[str]:
     """``batch`` task strings from one string or a sequence of ``batch`` strings."""
     if isinstance(task, str):

@@ -24,7 +24,7 @@ from typing import Any
 
 import torch
 
-from deas_vla.embeddings.base import Encoder
+from deas_vla.embeddings.base import Encoder, check_images
 from deas_vla.embeddings.hf import resolve_device_dtype
 from deas_vla.errors import DeasError, require
 from deas_vla.fingerprint import file_digest
@@ -131,17 +131,9 @@ class EfficientNetEncoder(Encoder):
         self, images: Mapping[str, torch.Tensor], tasks: Sequence[str], state: torch.Tensor | None = None
     ) -> torch.Tensor:
         """``{key: (B, C, H, W) uint8}`` -> ``(B, 1280 * n_cameras)`` float32 (``tasks`` and ``state`` unused)."""
-        missing = [k for k in self.image_keys if k not in images]
-        if missing:
-            raise DeasError(f"the {NAME} encoder needs camera(s) {missing}; got {sorted(images)}")
-        batch = len(tasks)
+        check_images(images, self.image_keys, len(tasks), NAME, rgb=True)
         parts = []
         for key in self.image_keys:
-            x = images[key]
-            if x.ndim != 4 or x.shape[0] != batch or x.dtype != torch.uint8 or x.shape[1] not in (1, 3):
-                raise DeasError(
-                    f"camera '{key}': expected ({batch}, 3, H, W) uint8, got {tuple(x.shape)} {x.dtype}"
-                )
-            pixels = preprocess(x.to(self.device)).to(self.torch_dtype)
+            pixels = preprocess(images[key].to(self.device)).to(self.torch_dtype)
             parts.append(self._net.extract_features(pixels).float().mean(dim=(2, 3)))
         return torch.cat(parts, dim=1)

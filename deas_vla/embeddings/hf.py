@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 
-from deas_vla.embeddings.base import Encoder
+from deas_vla.embeddings.base import Encoder, check_images
 from deas_vla.errors import DeasError, require
 from deas_vla.fingerprint import file_digest
 from deas_vla.pooling import masked_mean
@@ -167,17 +167,7 @@ class HFEncoder(Encoder):
         self, images: Mapping[str, torch.Tensor], tasks: Sequence[str], state: torch.Tensor | None = None
     ) -> torch.Tensor:
         """``{key: (B, C, H, W) uint8}`` + ``B`` instructions -> ``(B, D)`` float32 (``state`` unused)."""
-        missing = [k for k in self.image_keys if k not in images]
-        if missing:
-            raise DeasError(f"encoder needs camera(s) {missing}; got {sorted(images)}")
-        batch = len(tasks)
-        for k in self.image_keys:
-            x = images[k]
-            if x.ndim != 4 or x.shape[0] != batch or x.dtype != torch.uint8:
-                raise DeasError(
-                    f"camera '{k}': expected ({batch}, C, H, W) uint8 for {batch} tasks, "
-                    f"got {tuple(x.shape)} {x.dtype}"
-                )
+        check_images(images, self.image_keys, len(tasks), "hf")
         frames = {k: images[k].cpu() for k in self.image_keys}
         stacks = self._hidden_stacks(frames, list(tasks))
         return torch.cat([masked_mean(h[self.layer], mask) for h, mask in stacks], dim=1)
