@@ -35,6 +35,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -61,6 +62,25 @@ def timed(fn: Callable[[], object], repeats: int, device: str) -> float:
 
 def params(module: torch.nn.Module) -> float:
     return sum(p.numel() for p in module.parameters()) / 1e6
+
+
+def shared_vs_naive(
+    policy: Any, pre: Any, post: Any, obs: dict[str, Any], shared: Any, naive: Any, repeats: int, device: str
+) -> list[str]:
+    """One ``predict_action_chunk`` call (with the processors) against best-of-10 through the ``shared``
+    and the ``naive`` (``shared_prefix=False``) adapter: the three report lines with their ratios."""
+
+    def one_call() -> None:
+        post(policy.predict_action_chunk(pre(dict(obs))))
+
+    t1 = timed(one_call, repeats, device)
+    ts = timed(lambda: shared.sample_chunks(obs, 10), repeats, device)
+    tn = timed(lambda: naive.sample_chunks(obs, 10), repeats, device)
+    return [
+        f"  one call              {t1 * 1e3:9.1f} ms",
+        f"  best-of-10 shared     {ts * 1e3:9.1f} ms   ratio {ts / t1:5.2f}x one call",
+        f"  best-of-10 naive      {tn * 1e3:9.1f} ms   ratio {tn / t1:5.2f}x one call",
+    ]
 
 
 def bench_diffusion(device: str, repeats: int) -> None:
@@ -155,20 +175,13 @@ def bench_smolvla(device: str, repeats: int, scale: float) -> None:
     shared = FlowMatchingVLAAdapter(policy, preprocessor=pre, postprocessor=post)
     naive = FlowMatchingVLAAdapter(policy, shared_prefix=False, preprocessor=pre, postprocessor=post)
 
-    def one_call() -> None:
-        post(policy.predict_action_chunk(pre(dict(obs))))
-
-    t1 = timed(one_call, repeats, device)
-    ts = timed(lambda: shared.sample_chunks(obs, 10), repeats, device)
-    tn = timed(lambda: naive.sample_chunks(obs, 10), repeats, device)
+    lines = shared_vs_naive(policy, pre, post, obs, shared, naive, repeats, device)
     print(
         f"SmolVLA at {scale:g}x SmolVLM2-500M widths ({cfg.num_vlm_layers} VLM layers, 512 px, chunk "
         f"{cfg.chunk_size}, {cfg.num_steps} steps): VLM {vlm:.0f}M (vision + text in use) vs expert "
         f"{expert:.0f}M params, ratio {vlm / expert:.1f}"
     )
-    print(f"  one call              {t1 * 1e3:9.1f} ms")
-    print(f"  best-of-10 shared     {ts * 1e3:9.1f} ms   ratio {ts / t1:5.2f}x one call")
-    print(f"  best-of-10 naive      {tn * 1e3:9.1f} ms   ratio {tn / t1:5.2f}x one call")
+    print("\n".join(lines))
 
 
 def bench_groot(device: str, repeats: int, scale: float) -> None:
@@ -242,21 +255,14 @@ def bench_groot(device: str, repeats: int, scale: float) -> None:
     naive = GrootAdapter(policy, shared_prefix=False, preprocessor=pre, postprocessor=post)
     tokens = int(pre(dict(obs))["input_ids"].shape[1])
 
-    def one_call() -> None:
-        post(policy.predict_action_chunk(pre(dict(obs))))
-
-    t1 = timed(one_call, repeats, device)
-    ts = timed(lambda: shared.sample_chunks(obs, 10), repeats, device)
-    tn = timed(lambda: naive.sample_chunks(obs, 10), repeats, device)
+    lines = shared_vs_naive(policy, pre, post, obs, shared, naive, repeats, device)
     print(
         f"GR00T N1.7 (LeRobot groot) at {scale:g}x its widths, {'bf16 autocast' if bf16 else 'float32'} "
         f"({tokens} backbone tokens, chunk "
         f"{shared.chunk_size}, {model.config.num_inference_timesteps} steps): backbone {backbone:.0f}M vs "
         f"action head {head:.0f}M params (+ vlln / vl_self_attention {params(model.action_head) - head:.0f}M)"
     )
-    print(f"  one call              {t1 * 1e3:9.1f} ms")
-    print(f"  best-of-10 shared     {ts * 1e3:9.1f} ms   ratio {ts / t1:5.2f}x one call")
-    print(f"  best-of-10 naive      {tn * 1e3:9.1f} ms   ratio {tn / t1:5.2f}x one call")
+    print("\n".join(lines))
 
 
 def bench_critic(repeats: int) -> None:
