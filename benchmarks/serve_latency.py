@@ -23,7 +23,6 @@ Run: ``python benchmarks/serve_latency.py [--requests 20] [--n 10]``.
 from __future__ import annotations
 
 import argparse
-import io
 import os
 import statistics
 import subprocess
@@ -33,26 +32,10 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 POLICY = "tests.fixtures.gr00t_double:make_gr00t_policy"
-
-
-def _npy_default(obj):
-    if isinstance(obj, np.ndarray):
-        out = io.BytesIO()
-        np.save(out, obj, allow_pickle=False)
-        return {"__ndarray_class__": True, "as_npy": out.getvalue()}
-    return obj
-
-
-def _npy_hook(obj):
-    if "__ndarray_class__" in obj:
-        return np.load(io.BytesIO(obj["as_npy"]), allow_pickle=False)
-    return obj
 
 
 def plain_server(port_file: str) -> None:
@@ -61,6 +44,7 @@ def plain_server(port_file: str) -> None:
     import zmq
 
     from deas_vla.serve.gr00t import load_policy
+    from tests.fixtures.gr00t_double import msgpack_default, msgpack_hook
 
     policy = load_policy(POLICY, None, None, "cpu")
     context = zmq.Context()
@@ -68,7 +52,7 @@ def plain_server(port_file: str) -> None:
     port = sock.bind_to_random_port("tcp://127.0.0.1")
     Path(port_file).write_text(str(port))
     while True:
-        request = msgpack.unpackb(sock.recv(), object_hook=_npy_hook)
+        request = msgpack.unpackb(sock.recv(), object_hook=msgpack_hook)
         if request.get("endpoint") == "kill":
             sock.send(msgpack.packb({}))
             break
@@ -76,7 +60,7 @@ def plain_server(port_file: str) -> None:
             result = policy.get_action(request["data"])
         except Exception as exc:
             result = {"error": str(exc)}
-        sock.send(msgpack.packb(result, default=_npy_default))
+        sock.send(msgpack.packb(result, default=msgpack_default))
     sock.close()
     context.term()
 
@@ -99,7 +83,7 @@ def _client_run(port: int, requests: int, seed: int, out: list[float]) -> None:
     import msgpack
     import zmq
 
-    from tests.fixtures.gr00t_double import gr00t_obs
+    from tests.fixtures.gr00t_double import gr00t_obs, msgpack_default, msgpack_hook
 
     context = zmq.Context()
     sock = context.socket(zmq.REQ)
@@ -107,11 +91,11 @@ def _client_run(port: int, requests: int, seed: int, out: list[float]) -> None:
     sock.connect(f"tcp://127.0.0.1:{port}")
     for i in range(requests + 2):
         payload = msgpack.packb(
-            {"endpoint": "get_action", "data": gr00t_obs(None, seed=seed + i)}, default=_npy_default
+            {"endpoint": "get_action", "data": gr00t_obs(None, seed=seed + i)}, default=msgpack_default
         )
         start = time.perf_counter()
         sock.send(payload)
-        answer = msgpack.unpackb(sock.recv(), object_hook=_npy_hook)
+        answer = msgpack.unpackb(sock.recv(), object_hook=msgpack_hook)
         if "error" in answer:
             raise SystemExit(f"server error: {answer['error']}")
         if i >= 2:

@@ -15,7 +15,6 @@ Every loop is bounded and every socket has a timeout.
 from __future__ import annotations
 
 import io
-import json
 import os
 import pickle
 import queue
@@ -43,6 +42,8 @@ from tests.fixtures.gr00t_double import (  # noqa: E402
     Gr00tN16Policy,
     gr00t_obs,
     make_gr00t_policy,
+    msgpack_default,
+    msgpack_hook,
     n16_obs,
 )
 
@@ -180,26 +181,10 @@ def n16_server(critic_dir):
 
 
 # ---- clients as Isaac-GR00T writes them ----------------------------------------------------------------
-def _npy_default(obj):
-    if isinstance(obj, np.ndarray):
-        out = io.BytesIO()
-        np.save(out, obj, allow_pickle=False)
-        return {"__ndarray_class__": True, "as_npy": out.getvalue()}
-    return obj
-
-
-def _npy_hook(obj):
-    if "__ModalityConfig_class__" in obj:
-        return json.loads(obj["as_json"])
-    if "__ndarray_class__" in obj:
-        return np.load(io.BytesIO(obj["as_npy"]), allow_pickle=False)
-    return obj
-
-
 SERIALIZERS = {
     "msgpack": (
-        lambda d: msgpack.packb(d, default=_npy_default),
-        lambda b: msgpack.unpackb(b, object_hook=_npy_hook),
+        lambda d: msgpack.packb(d, default=msgpack_default),
+        lambda b: msgpack.unpackb(b, object_hook=msgpack_hook),
     ),
     "torch": (
         lambda d: (lambda buf: (torch.save(d, buf), buf.getvalue())[1])(io.BytesIO()),
