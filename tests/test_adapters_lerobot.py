@@ -22,12 +22,12 @@ from deas_vla.adapters.lerobot import (  # noqa: E402
     LeRobotAdapter,
 )
 from tests.fixtures.tiny_models import (  # noqa: E402
-    _features,
     _finish,
     lerobot_obs,
     make_act,
     make_diffusion,
     make_smolvla,
+    tiny_diffusion_config,
     write_tiny_smolvlm,
 )
 
@@ -338,27 +338,11 @@ def test_act_wrong_state_size_and_channels_last_images():
 
 def make_image_diffusion(crop_shape: tuple[int, int] | None):
     """A tiny Diffusion policy on ``observation.state`` (3) + a 64x64 camera (ResNet-18, random weights)."""
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
 
     inputs = {"observation.state": (3,), "observation.image": (3, 64, 64)}
-    input_features, output_features = _features(inputs, 2)
-    cfg = DiffusionConfig(
-        input_features=input_features,
-        output_features=output_features,
-        n_obs_steps=2,
-        horizon=16,
-        n_action_steps=8,
-        down_dims=(16, 32),
-        diffusion_step_embed_dim=16,
-        kernel_size=3,
-        n_groups=4,
-        num_train_timesteps=20,
-        num_inference_steps=2,
-        crop_shape=crop_shape,
-        spatial_softmax_num_keypoints=4,
-        pretrained_backbone_weights=None,
-        device="cpu",
+    cfg = tiny_diffusion_config(
+        inputs, 2, num_inference_steps=2, crop_shape=crop_shape, spatial_softmax_num_keypoints=4
     )
     torch.manual_seed(0)
     return _finish(DiffusionPolicy(cfg), inputs, 2)

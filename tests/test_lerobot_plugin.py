@@ -107,31 +107,14 @@ def _write_rollouts(root: Path, episodes: int = 6) -> Path:
 
 def _write_base(folder: Path, dataset: Path) -> Path:
     """A random-weight Diffusion policy (DDIM: deterministic given its initial noise) + its processors."""
-    from lerobot.configs import FeatureType, PolicyFeature
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
-    cfg = DiffusionConfig(
-        input_features={
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(2,)),
-            "observation.environment_state": PolicyFeature(type=FeatureType.ENV, shape=(16,)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(2,))},
-        n_obs_steps=2,
-        horizon=16,
-        n_action_steps=8,
-        down_dims=(16, 32),
-        diffusion_step_embed_dim=16,
-        kernel_size=3,
-        n_groups=4,
-        num_train_timesteps=20,
-        num_inference_steps=4,
-        noise_scheduler_type="DDIM",
-        pretrained_backbone_weights=None,
-        device="cpu",
-    )
+    from tests.fixtures.tiny_models import tiny_diffusion_config
+
+    inputs = {"observation.state": (2,), "observation.environment_state": (16,)}
+    cfg = tiny_diffusion_config(inputs, 2, num_inference_steps=4, noise_scheduler_type="DDIM")
     torch.manual_seed(0)
     policy = DiffusionPolicy(cfg)
     stats = LeRobotDataset("local/pusht_rollouts", root=dataset).meta.stats

@@ -41,34 +41,19 @@ ROBOT_FEATURES = {**{j: float for j in JOINTS}, CAMERA: (40, 48, 3)}
 
 
 def _write_base(folder: Path) -> Path:
-    from lerobot.configs import FeatureType, PolicyFeature
-    from lerobot.policies.diffusion.configuration_diffusion import DiffusionConfig
     from lerobot.policies.diffusion.modeling_diffusion import DiffusionPolicy
     from lerobot.policies.factory import make_pre_post_processors
 
-    from tests.fixtures.tiny_models import dataset_stats
+    from tests.fixtures.tiny_models import dataset_stats, tiny_diffusion_config
 
     inputs = {"observation.state": (3,), f"observation.images.{CAMERA}": (3, IMAGE, IMAGE)}
-    cfg = DiffusionConfig(
-        input_features={
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(3,)),
-            f"observation.images.{CAMERA}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, IMAGE, IMAGE)),
-        },
-        output_features={"action": PolicyFeature(type=FeatureType.ACTION, shape=(3,))},
-        n_obs_steps=2,
-        horizon=16,
-        n_action_steps=8,
-        down_dims=(16, 32),
-        diffusion_step_embed_dim=16,
-        kernel_size=3,
-        n_groups=4,
+    cfg = tiny_diffusion_config(
+        inputs,
+        3,
         crop_shape=None,
         spatial_softmax_num_keypoints=8,
-        num_train_timesteps=20,
         num_inference_steps=3,
         noise_scheduler_type="DDIM",
-        pretrained_backbone_weights=None,
-        device="cpu",
     )
     torch.manual_seed(0)
     policy = DiffusionPolicy(cfg)
