@@ -1,3 +1,3 @@
 """Fixtures shared by every test module live in :mod:`tests.fixtures` and load as pytest plugins."""
 
-pytest_plugins = ["tests.fixtures.datasets"]
+pytest_plugins = ["tests.fixtures.datasets", "tests.fixtures.threads"]

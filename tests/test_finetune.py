@@ -16,6 +16,7 @@ import torch
 from deas_vla import DeasError
 
 pytest.importorskip("lerobot")
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -27,14 +28,6 @@ FEATURES = {
     "next.success": {"dtype": "bool", "shape": (1,), "names": None},
     "next.done": {"dtype": "bool", "shape": (1,), "names": None},
 }
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def write_dataset(root: Path, lengths: list[int], succeed: list[bool], seed: int) -> Path:

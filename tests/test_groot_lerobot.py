@@ -20,7 +20,7 @@ import torch
 
 pytest.importorskip("lerobot")
 pytest.importorskip("tree", reason="dm-tree is not installed (pip install -e '.[lerobot]')")
-pytestmark = [pytest.mark.lerobot]
+pytestmark = [pytest.mark.lerobot, pytest.mark.usefixtures("one_torch_thread")]
 
 from deas_vla import Critic, DeasError, ValueGuidedSampler, cli  # noqa: E402
 from deas_vla.adapters import as_adapter  # noqa: E402
@@ -42,15 +42,6 @@ HORIZON = 4
 
 def gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Two shared CPU cores: torch's default threads make each tiny call ~10x slower here."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="session")

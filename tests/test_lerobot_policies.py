@@ -18,7 +18,7 @@ import torch
 
 pytest.importorskip("lerobot")
 pytest.importorskip("transformers")
-pytestmark = [pytest.mark.lerobot]
+pytestmark = [pytest.mark.lerobot, pytest.mark.usefixtures("one_torch_thread")]
 
 from deas_vla import Critic, CriticConfig, DeasError, ValueGuidedSampler  # noqa: E402
 from deas_vla.adapters import as_adapter  # noqa: E402
@@ -30,14 +30,6 @@ from tests.fixtures.tiny_models import dataset_stats  # noqa: E402
 STATE, ACTION, CHUNK, H = 4, 3, 6, 4
 CAMERA = "observation.images.image"
 TASKS = ["pick the cube", "open the drawer now"]
-
-
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def gen(seed: int) -> torch.Generator:

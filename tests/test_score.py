@@ -20,16 +20,8 @@ from deas_vla.weights import (
 )
 from tests.fixtures.datasets import write_robomimic_hdf5
 
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 H = 4
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Two shared cores: one torch thread per test process is many times faster than oversubscription."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 # ---- the weight functions -----------------------------------------------------------------------------
