@@ -11,10 +11,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +27,7 @@ from deas_vla.errors import DeasError
 from deas_vla.objective import Learner
 from deas_vla.train import PolicyChunks, TrainConfig, frames_digest, prepare_data, train_critic
 from tests.fixtures.problems import countdown_rollouts
+from tests.fixtures.processes import run_python
 
 REPO = Path(__file__).parent.parent
 SMALL = dict(horizon=4, batch_size=16, q_hidden=(16,), v_hidden=(16,), val_fraction=0.2, progress=False)
@@ -132,20 +131,7 @@ train_critic(cfg, countdown_rollouts(num_episodes=16, max_len=14))
 
 def _run(out: Path, table: Path, steps: int, resume: bool, kill_after: str | None = None) -> None:
     code = _SCRIPT.format(out=str(out), table=str(table), steps=steps, resume=resume, small=SMALL)
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
-    )
-    if kill_after:
-        deadline = time.time() + 120
-        while not (out / "checkpoints" / kill_after).exists():
-            assert proc.poll() is None, proc.stdout.read().decode()
-            assert time.time() < deadline
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        return
-    output = proc.communicate(timeout=300)[0].decode()
-    assert proc.returncode == 0, output
+    run_python(code, out / "checkpoints" / kill_after if kill_after else None)
 
 
 def test_a_killed_qc_run_resumes_to_the_same_weights(tmp_path) -> None:

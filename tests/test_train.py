@@ -1,10 +1,6 @@
 """Critic training end to end: closed-form values, resume after a kill, outputs and flag errors."""
 
 import json
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +11,8 @@ from safetensors.torch import load_file
 from deas_vla import Critic
 from deas_vla.train import TrainConfig, prepare_data, train_critic
 from tests.fixtures.problems import countdown_rollouts, dual_discounted
+from tests.fixtures.processes import run_python
 
-REPO = Path(__file__).parent.parent
 H = 8
 SMALL = dict(
     horizon=H,
@@ -63,21 +59,8 @@ train_critic(cfg, countdown_rollouts(num_episodes=30, max_len=30))
 
 def _run(out: Path, steps: int, resume: bool, kill_after_checkpoint: bool = False) -> None:
     code = _SCRIPT.format(out=str(out), steps=steps, resume=resume, small=SMALL)
-    proc = subprocess.Popen(
-        [sys.executable, "-c", code], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT
-    )
-    if kill_after_checkpoint:
-        # killed right after the second checkpoint appears: mid-training, 80 steps before the end
-        deadline = time.time() + 120
-        while not (out / "checkpoints" / "step-00000040").exists():
-            assert proc.poll() is None, proc.stdout.read().decode()
-            assert time.time() < deadline
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGKILL)
-        proc.wait()
-        return
-    output = proc.communicate(timeout=300)[0].decode()
-    assert proc.returncode == 0, output
+    # killed right after the second checkpoint appears: mid-training, 80 steps before the end
+    run_python(code, out / "checkpoints" / "step-00000040" if kill_after_checkpoint else None)
 
 
 def test_killed_run_resumes_to_the_same_weights(tmp_path):
