@@ -112,6 +112,9 @@ from deas_vla.recipes.robocasa.views import rollout_modality
 
 # ---- subcommands ---------------------------------------------------------------------------------------
 def _status_or_exit(task: str) -> int:
+    """0 when ``task`` is a known task and RoboCasa is installed; else the installation steps on stderr
+    and 2 (an unknown task is a :class:`DeasError`)."""
+    find_task(task)
     robocasa, instructions = robocasa_status(task)
     if robocasa is None:
         print(instructions, file=sys.stderr)
@@ -198,7 +201,6 @@ def _cmd_tasks(cfg: TasksConfig) -> int:
 
 
 def _cmd_check(cfg: CheckConfig) -> int:
-    find_task(cfg.task)
     if rc := _status_or_exit(cfg.task):
         return rc
     version = robocasa_version()
@@ -214,7 +216,6 @@ def _cmd_check(cfg: CheckConfig) -> int:
 
 
 def _cmd_collect(cfg: CollectConfig) -> int:
-    find_task(cfg.task)
     if rc := _status_or_exit(cfg.task):
         return rc
     return collect_robocasa(cfg)
@@ -265,7 +266,6 @@ def collect_robocasa(cfg: CollectConfig) -> int:
 
 
 def _cmd_evaluate(cfg: EvaluateConfig) -> int:
-    find_task(cfg.task)
     if rc := _status_or_exit(cfg.task):
         return rc
     return evaluate_robocasa(cfg)
