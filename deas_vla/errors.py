@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+from typing import Any
+
 
 class DeasError(Exception):
     """A user-facing error: bad input, a wrong flag, a missing file or key.
@@ -44,3 +48,15 @@ def require_device(device: object, flag: str) -> None:
         raise DeasError(
             f"{flag} {device}: torch sees no CUDA GPU here (torch.cuda.is_available() is False); use cpu"
         )
+
+
+def read_json_object(path: Path) -> dict[str, Any]:
+    """The JSON object in ``path``; a :class:`DeasError` naming the file when it cannot be read or
+    parsed, or holds something other than an object."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DeasError(f"{path}: cannot read JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise DeasError(f"{path}: expected a JSON object")
+    return data

@@ -25,7 +25,6 @@ that is neither a complete local folder nor reachable, a tokenizer folder withou
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ import torch
 
 from deas_vla.adapters.base import repeat_batch, seeded_global_rng, weights_digest
 from deas_vla.adapters.lerobot import SharedPrefixAdapter
-from deas_vla.errors import DeasError, require
+from deas_vla.errors import DeasError, read_json_object, require
 from deas_vla.pooling import masked_mean
 
 VLM_STEP = "groot_n1_7_vlm_encode_v1"
@@ -292,16 +291,6 @@ def _hub_problem(repo_id: str) -> str | None:
     return None
 
 
-def _read_json(path: Path) -> dict[str, Any]:
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DeasError(f"{path}: cannot read JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise DeasError(f"{path}: expected a JSON object")
-    return data
-
-
 def check_groot_base(base: str, where: str) -> None:
     """``base`` (a GR00T config's ``base_model_path``) is a complete local N1.7 folder or a hub id
     that loads here."""
@@ -349,7 +338,7 @@ def check_groot_checkpoint(folder: str | Path) -> None:
     config_file = folder / "config.json"
     if not config_file.is_file():
         raise DeasError(f"{config_file}: not found (a LeRobot GR00T checkpoint folder holds config.json)")
-    config = _read_json(config_file)
+    config = read_json_object(config_file)
     if config.get("type") != "groot":
         raise DeasError(f"{config_file}: type is {config.get('type')!r}, not 'groot'")
     if not (folder / "model.safetensors").is_file():
@@ -364,7 +353,7 @@ def check_groot_checkpoint(folder: str | Path) -> None:
         raise DeasError(f"{config_file}: no base_model_path (the GR00T N1.7 model the policy is built on)")
     check_groot_base(base, str(config_file))
     pre_file = folder / "policy_preprocessor.json"
-    for step in _read_json(pre_file).get("steps", []):
+    for step in read_json_object(pre_file).get("steps", []):
         if isinstance(step, dict) and step.get("registry_name") == VLM_STEP:
             name = (step.get("config") or {}).get("model_name")
             if not isinstance(name, str) or not name:

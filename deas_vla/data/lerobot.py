@@ -33,7 +33,7 @@ import pyarrow.parquet as pq
 
 from deas_vla.data.episodes import Rollouts
 from deas_vla.data.keys import FLAGS, as_flags, check_finite, split_keys
-from deas_vla.errors import DeasError
+from deas_vla.errors import DeasError, read_json_object
 
 if TYPE_CHECKING:
     from deas_vla.data.keys import KeySpec
@@ -112,7 +112,7 @@ class _Folder:
         fps = self.info.get("fps")
         self.fps = float(fps) if isinstance(fps, (int, float)) and fps > 0 else None
         self.modality_path = root / "meta" / "modality.json"
-        self.modality = _read_json(self.modality_path) if self.modality_path.is_file() else None
+        self.modality = read_json_object(self.modality_path) if self.modality_path.is_file() else None
         for group in _MODALITY_DEFAULT_COLUMN:
             parts = (self.modality or {}).get(group)
             if parts is not None and not (
@@ -301,16 +301,6 @@ def chunks_size(info: dict, root: Path) -> int:
         raise DeasError(
             f"{root / 'meta' / 'info.json'}: 'chunks_size' is {json.dumps(value)}, expected a positive integer"
         )
-    return value
-
-
-def _read_json(path: Path) -> dict:
-    try:
-        value = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise DeasError(f"{path}: cannot read JSON ({exc})") from exc
-    if not isinstance(value, dict):
-        raise DeasError(f"{path}: expected a JSON object")
     return value
 
 
