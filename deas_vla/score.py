@@ -548,12 +548,10 @@ def score_dataset(cfg: ScoreConfig) -> Path:
     Raises :class:`DeasError` on bad input (non-finite advantages, an embedding the critic was not
     trained on, out-of-range settings, an output inside a dataset or holding other files).
     """
-    import shutil
-
     from deas_vla.checkpoint import atomic_write_json
     from deas_vla.critic import Critic
     from deas_vla.fingerprint import file_digest
-    from deas_vla.staging import replace_folder, temporary_beside
+    from deas_vla.staging import written_whole
 
     cfg.validate()
     out = Path(cfg.output)
@@ -572,9 +570,8 @@ def score_dataset(cfg: ScoreConfig) -> Path:
         "critic": critic_fingerprint(critic_dir, critic),
         **summary,
     }
-    tmp = temporary_beside(out, "score")
-    try:
-        tmp.mkdir()
+    # a previous score output (check_output) is replaced as a whole
+    with written_whole(out, "score", "the scores") as tmp:
         _write_parquet(columns, tmp / SCORES_FILE, meta)
         if cfg.format == "lerobot-rabc":
             _write_parquet(
@@ -590,13 +587,6 @@ def score_dataset(cfg: ScoreConfig) -> Path:
         meta["files"] = {p.name: file_digest(p) for p in sorted(tmp.iterdir())}
         atomic_write_json(meta, tmp / META_FILE)
         save_config(cfg, tmp / CONFIG_FILE)
-        replace_folder(tmp, out)  # a previous score output (check_output) is replaced as a whole
-    except OSError as exc:
-        raise DeasError(
-            f"--output {out}: cannot write the scores ({exc.strerror or exc}); nothing was written there"
-        ) from exc
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out / SCORES_FILE
 
 

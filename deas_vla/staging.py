@@ -11,7 +11,11 @@ from __future__ import annotations
 
 import os
 import shutil
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+
+from deas_vla.errors import DeasError
 
 
 def temporary_beside(out: str | os.PathLike, tag: str) -> Path:
@@ -45,6 +49,24 @@ def replace_folder(tmp: Path, out: str | os.PathLike) -> None:
         raise
     if moved:
         shutil.rmtree(old, ignore_errors=True)
+
+
+@contextmanager
+def written_whole(out: str | os.PathLike, tag: str, what: str) -> Iterator[Path]:
+    """The created :func:`temporary_beside` folder of ``out`` for the body to fill; then it replaces
+    ``out`` (:func:`replace_folder`). An ``OSError`` on the way is one :class:`DeasError` naming
+    ``--output`` and ``what``; the temporary folder is removed whatever happens."""
+    tmp = temporary_beside(out, tag)
+    try:
+        tmp.mkdir()
+        yield tmp
+        replace_folder(tmp, out)
+    except OSError as exc:
+        raise DeasError(
+            f"--output {out}: cannot write {what} ({exc.strerror or exc}); nothing was written there"
+        ) from exc
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def _alive(pid: int) -> bool:

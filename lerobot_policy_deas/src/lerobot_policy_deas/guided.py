@@ -28,7 +28,7 @@ from pathlib import Path
 
 from deas_vla.config import Command, option
 from deas_vla.errors import DeasError
-from deas_vla.staging import replace_folder, temporary_beside
+from deas_vla.staging import written_whole
 
 from . import modeling_deas as modeling
 from .configuration_deas import DeasConfig
@@ -102,9 +102,7 @@ def write_guided(cfg: GuidedConfig) -> Path:
     )
     modeling.check_fit(config, base_cfg, critic, base_dir, critic_dir)
 
-    tmp = temporary_beside(out, "tmp")
-    try:
-        tmp.mkdir()
+    with written_whole(out, "tmp", "the guided folder") as tmp:
         if cfg.copy:
             _copy_files(base_dir, tmp / modeling.BASE_DIR)
             _copy_files(critic_dir, tmp / modeling.CRITIC_DIR, CRITIC_FILES)
@@ -121,13 +119,6 @@ def write_guided(cfg: GuidedConfig) -> Path:
             modeling.DeasPolicy.from_pretrained(tmp)
         except DeasError as exc:  # name the user's folders, not the temporary copies
             raise DeasError(_user_paths(str(exc), tmp, base_dir, critic_dir, out)) from exc
-        replace_folder(tmp, out)
-    except OSError as exc:
-        raise DeasError(
-            f"--output {out}: cannot write the guided folder ({exc.strerror or exc}); nothing was written there"
-        ) from exc
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
     return out
 
 
