@@ -14,14 +14,7 @@ import torch
 from deas_vla import DeasError
 
 pytest.importorskip("lerobot")
-
-
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _train_batch(policy, batch: int = 4, seed: int = 1) -> dict[str, torch.Tensor]:
