@@ -60,3 +60,133 @@ def test_a_fine_tune_is_one_record(tmp_path: Path) -> None:
     folders = [s.folder_in(cfg) for s in STAGES]
     assert len(folders) == len(set(folders))  # no two stages write one folder
     assert folders.index("critic_qc") > folders.index("policy_bc_all")  # QC bootstraps from the actor
+
+
+# ---- --critic-encoder: which frozen features the pixel critics read ---------------------------------------
+def _pixels(tmp_path: Path, **kw: object) -> DemoConfig:
+    return DemoConfig(policy="diffusion", observation="pixels", quick=True, output=str(tmp_path), **kw).resolved()
+
+
+def test_the_default_critic_encoder_keeps_every_stage_of_a_pixel_run(tmp_path: Path) -> None:
+    from deas_vla.recipes.demo.stages import DemoRun, embed_spec, rollout_settings
+
+    cfg = _pixels(tmp_path)
+    settings = cfg.stage_settings()
+    assert cfg.critic_encoder == "policy" and settings == _pixels(tmp_path, critic_encoder="policy").stage_settings()
+    # the folders and settings runs made before the flag recorded
+    assert {"embeddings", "critic_h16", "critic_h1"} <= set(settings)
+    assert not any("efficientnet" in name or "critic_encoder" in s for name, s in settings.items())
+    assert settings["embeddings"] == rollout_settings(cfg)
+    assert settings["critic_h1"] == {
+        **rollout_settings(cfg),
+        "critic_steps": 1000,
+        "critic_width": 256,
+        "critic_depth": 3,
+        "batch_size": 256,
+        "expectile": 0.9,
+        "horizon": 1,
+    }
+    assert renamed_folders(cfg) == {}
+    run = DemoRun(cfg, env=None)  # type: ignore[arg-type]
+    assert run.embeddings == cfg.run_dir / "embeddings"
+    assert embed_spec(cfg) == f"policy:{cfg.run_dir / 'diffusion_policy'}"
+    assert [s.label_in(cfg) for s in STAGES if s.folder_in(cfg) in ("embeddings", "critic_h16")] == [
+        "embed rollouts (policy features)",
+        "train DEAS critic (H=16)",
+    ]
+
+
+def test_efficientnet_features_get_their_own_embedding_and_critic_stages(tmp_path: Path) -> None:
+    from deas_vla.recipes.demo.stages import DemoRun, embed_spec
+
+    base, cfg = _pixels(tmp_path), _pixels(tmp_path, critic_encoder="efficientnet-lite0")
+    before, settings = base.stage_settings(), cfg.stage_settings()
+    mine = {"embeddings": "embeddings_efficientnet_lite0"} | {
+        c: f"{c}_efficientnet_lite0" for c in ("critic_h16", "critic_h1", "critic_qc")
+    }
+    assert set(settings) == (set(before) - set(mine)) | set(mine.values())
+    for old, new in mine.items():
+        assert settings[new] == {**before[old], "critic_encoder": "efficientnet-lite0"}
+    # the base policy and the rollouts are shared with the default's run; what reads a critic follows it
+    assert cfg.run_dir == base.run_dir
+    for name in ("bc_rollouts", "bc_demos", "diffusion_policy", "diffusion_config", "rollouts"):
+        assert settings[name] == before[name]
+    for name in ("scores", "policy_awr", "guided_rollouts"):
+        assert settings[name] == {**before[name], "critic_encoder": "efficientnet-lite0"}
+    assert critic_dir(cfg, "deas").name == "critic_h16_efficientnet_lite0"
+    assert critic_dir(cfg, "h1").name == "critic_h1_efficientnet_lite0"
+    assert DemoRun(cfg, env=None).embeddings == cfg.run_dir / "embeddings_efficientnet_lite0"  # type: ignore[arg-type]
+    assert embed_spec(cfg) == "efficientnet-lite0"
+    labels = {s.folder_in(cfg): s.label_in(cfg) for s in STAGES}
+    assert labels["embeddings_efficientnet_lite0"] == "embed rollouts (EfficientNet-Lite0 features)"
+    assert labels["critic_h16_efficientnet_lite0"] == "train DEAS critic (H=16) on EfficientNet-Lite0 features"
+    # a run folder holding the default's stages: switching encoders, and back, drops none of them
+    run, made = cfg.run_dir, [n for s in STAGES if s.needed(base) for n in s.outputs(base)]
+    assert {"embeddings", "critic_h16", "critic_h1", "rollouts", "diffusion_policy"} <= set(made)
+    for name in made:
+        (run / name).mkdir(parents=True)
+    (run / "stages.json").write_text(json.dumps(before))
+    assert prepare_stages(run, settings, renamed=renamed_folders(cfg)) == []
+    for name in mine.values():
+        (run / name).mkdir(exist_ok=True)
+    assert prepare_stages(run, before, renamed=renamed_folders(base)) == []
+    assert all((run / name).is_dir() for name in [*made, *mine.values()])
+    h8 = _pixels(tmp_path, critic_encoder="efficientnet-lite0", horizon=8)
+    assert renamed_folders(h8) == {"critic_h8_efficientnet_lite0": "critic_h16_efficientnet_lite0"}
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["--critic-encoder", "efficientnet-lite0"],
+            "error: --critic-encoder efficientnet-lite0 needs --observation pixels (the critics of "
+            "--observation state read the object poses)",
+        ),
+        (
+            ["--policy", "diffusion", "--observation", "pixels", "--critic-encoder", "resnet18"],
+            "error: unknown --critic-encoder 'resnet18'; valid: policy, efficientnet-lite0",
+        ),
+    ],
+)
+def test_a_critic_encoder_the_setting_cannot_use_is_refused_before_any_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture, args: list[str], message: str
+) -> None:
+    from deas_vla.cli import main
+
+    assert main(["demo", "--quick", "--output", str(tmp_path / "out"), *args]) == 2
+    assert capsys.readouterr().err.strip().splitlines() == [message]
+    assert not any(tmp_path.iterdir())
+
+
+def test_the_report_says_which_features_the_critic_read(tmp_path: Path) -> None:
+    from deas_vla.recipes.demo.cli import _critic_input
+
+    folder = tmp_path / "run" / "critic_h16_efficientnet_lite0"
+    folder.mkdir(parents=True)
+    fp = {"source": "efficientnet", "id": "efficientnet-lite0", "image_keys": ["observation.images.agentview"]}
+    (folder / "config.json").write_text(json.dumps({"embedding_fingerprint": {**fp, "dim": 1280}}))
+    tc = {"embeddings": str(tmp_path / "run" / "embeddings_efficientnet_lite0")}
+    assert _critic_input(folder, tc) == (
+        "frozen ImageNet EfficientNet-Lite0 features of observation.images.agentview (--critic-encoder "
+        "efficientnet-lite0, 1280-dim, cache embeddings_efficientnet_lite0)"
+    )
+    (folder / "config.json").write_text(json.dumps({"embedding_fingerprint": {"source": "policy", "dim": 256}}))
+    assert _critic_input(folder, {"embeddings": str(tmp_path / "run" / "embeddings")}).startswith(
+        f"the base policy's frozen features (policy:{tmp_path / 'run' / 'diffusion_policy'}"
+    )
+
+
+def test_the_camera_frame_the_policy_gets_at_inference_is_the_one_the_cache_encoded() -> None:
+    """The evaluation hands the encoder the policy's batch (``(1, 3, H, W)`` float in [0, 1]); the
+    encoder turns it back into exactly the recorded ``(H, W, 3)`` uint8 frame, channels first."""
+    import numpy as np
+    import torch
+
+    from deas_vla.embeddings.base import as_uint8_images
+    from deas_vla.recipes.robosuite_env import IMAGE_PREFIX, lerobot_policy_batch
+
+    frame = np.arange(16 * 16 * 3, dtype=np.int64).reshape(16, 16, 3).__mod__(256).astype(np.uint8)
+    key = IMAGE_PREFIX + "agentview"
+    batch = lerobot_policy_batch({key: frame, "task": "lift"})
+    assert torch.equal(as_uint8_images(batch[key], key), torch.from_numpy(frame).permute(2, 0, 1)[None])

@@ -15,7 +15,8 @@ own seeds, then rolled out itself to make the critics' data, as a fine-tuned VLA
 (demos + all rollouts: the RL methods' actor), ``filtered-bc`` (demos + successful rollouts) and
 ``awr`` (demos + rollouts weighted by the critic's advantages). ``--observation pixels``: the
 diffusion policy sees one camera + proprioception, and the critics are trained on its frozen
-features (``deas-vla embed --encoder policy:<checkpoint>``). ``--rounds K``: each later round
+features (``deas-vla embed --encoder policy:<checkpoint>``) or, with ``--critic-encoder efficientnet-lite0``,
+on frozen ImageNet EfficientNet-Lite0 features of the camera. ``--rounds K``: each later round
 collects with the previous round's best 1x-cost policy guided by its critic, retrains the critic
 on all rollouts so far, fine-tunes on the guided rollouts and evaluates (:mod:`deas_vla.recipes.demo.rounds`).
 
@@ -73,6 +74,10 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     cfg = cfg.resolved()
     if cfg.pixels:
         check_offscreen_gl()
+    if cfg.pixels and cfg.critic_encoder == "efficientnet-lite0":
+        from deas_vla.embeddings.efficientnet import weights_file
+
+        weights_file()  # the packaged ImageNet weights are there and intact, before any stage runs
     methods = cfg.method_entries()
     torch.set_num_threads(cfg.threads)
     run = DemoRun(cfg, RobosuiteEnv(cfg.env_config()))
@@ -148,17 +153,31 @@ def critic_line(run: DemoRun, name: str, heldout: dict[str, Any]) -> str:
             f"the max over {chunks} {cfg.actor_name()}-policy chunks at s_(t+H) of the target Q "
             f"(deas_vla/recipes/qc.py), {trained}"
         )
-    critic_input = (
-        f"the base policy's frozen features (policy:{run.dir / 'diffusion_policy'}, global conditioning)"
-        if cfg.pixels
-        else "the object poses (observation.environment_state)"
-    )
+    critic_input = _critic_input(folder, tc) if cfg.pixels else "the object poses (observation.environment_state)"
     reward = str(heldout.get("reward") or tc["reward"]).split(":")[0]
     horizon = f" H={tc['horizon']}" if kind.chunk else ""
     return (
         f"{kind.label}{horizon} on {critic_input}, gamma1={tc['gamma1']}, gamma2={tc['gamma2']}, "
         f"expectile {tc['expectile']}, {reward} reward, {trained}"
     )
+
+
+def _critic_input(folder: Path, tc: dict[str, Any]) -> str:
+    """The features the pixel critic in ``folder`` read, as its config's embedding fingerprint records them
+    (``tc``: its training settings, which name the feature cache)."""
+    from deas_vla.recipes.stage_cache import read_json
+
+    config = read_json(folder / "config.json", "the critic's config", f"delete {folder} to train it again")
+    fp = config.get("embedding_fingerprint") or {}
+    cache = f"cache {Path(str(tc.get('embeddings'))).name}"
+    if fp.get("source") == "efficientnet":
+        return (
+            f"frozen ImageNet EfficientNet-Lite0 features of {', '.join(fp.get('image_keys') or [])} "
+            f"(--critic-encoder efficientnet-lite0, {fp.get('dim')}-dim, {cache})"
+        )
+    if fp.get("source") == "policy":
+        return f"the base policy's frozen features (policy:{folder.parent / 'diffusion_policy'}, global conditioning, {cache})"
+    return f"embedding {fp} ({cache})"
 
 
 def report_meta(

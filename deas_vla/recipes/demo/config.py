@@ -17,7 +17,7 @@ from deas_vla.config import option
 from deas_vla.errors import DeasError
 from deas_vla.recipes.demo.diffusion import HORIZON_MULTIPLE
 from deas_vla.recipes.demo.rounds import ROUND_METHODS
-from deas_vla.recipes.demo.stages import CRITICS, STAGES, finetuned_policies, stage_settings
+from deas_vla.recipes.demo.stages import CRITIC_ENCODERS, CRITICS, STAGES, finetuned_policies, stage_settings
 from deas_vla.recipes.methods import ACTOR, ALIASES, METHODS, Method, select_methods
 from deas_vla.recipes.parallel import ExecutorOptions
 from deas_vla.recipes.robosuite_env import TASKS, EnvConfig
@@ -26,7 +26,7 @@ POLICIES = ("scripted", "diffusion")
 OBSERVATIONS = ("state", "pixels")
 ROUND_MODES = ("awr", "filtered")
 #: the default ``--methods`` per setting (``scripted`` has no fine-tuned policies: its RL methods
-#: run over the base policy; ``pixels`` critics are trained on the base policy's own features)
+#: run over the base policy; ``pixels`` critics are trained on frozen features, ``--critic-encoder``)
 DEFAULT_METHODS = {
     "scripted": ("base", "deas", "deas-softmax", "iql-h1", "qc"),
     "diffusion": (
@@ -107,7 +107,13 @@ class DemoConfig(ExecutorOptions):
     observation: str = option(
         "state",
         help="what the policy and critics see: state (object poses) or pixels (one camera + proprioception, "
-        "--policy diffusion; the critics on the policy's frozen features)",
+        "--policy diffusion; the critics on frozen features, see --critic-encoder)",
+    )
+    critic_encoder: str = option(
+        "policy",
+        help="the frozen features the critics of --observation pixels read: policy (the base policy's own, "
+        "embed --encoder policy:<checkpoint>) or efficientnet-lite0 (ImageNet EfficientNet-Lite0 features of "
+        "the camera; its embedding and critic folders end in _efficientnet_lite0)",
     )
     rounds: int = option(
         1, help="rounds of collect -> critic -> fine-tune -> evaluate (K > 1: --policy diffusion, state)"
@@ -176,6 +182,15 @@ class DemoConfig(ExecutorOptions):
         if self.observation not in OBSERVATIONS:
             raise DeasError(f"unknown --observation {self.observation!r}; valid: {', '.join(OBSERVATIONS)}")
         pixels = self.observation == "pixels"
+        if self.critic_encoder not in CRITIC_ENCODERS:
+            raise DeasError(
+                f"unknown --critic-encoder {self.critic_encoder!r}; valid: {', '.join(CRITIC_ENCODERS)}"
+            )
+        if self.critic_encoder != "policy" and not pixels:
+            raise DeasError(
+                f"--critic-encoder {self.critic_encoder} needs --observation pixels (the critics of "
+                f"--observation {self.observation} read the object poses)"
+            )
         if pixels and self.policy != "diffusion":
             raise DeasError(
                 "--observation pixels needs --policy diffusion (the scripted policy reads the object poses)"
@@ -210,8 +225,8 @@ class DemoConfig(ExecutorOptions):
                     if m.policy not in finetuned_policies() and m.critic != "qc" and m.name not in ROUND_METHODS
                 ]
                 raise DeasError(
-                    f"--methods {','.join(bad)}: not in the pixel setting (its critics are trained on the base "
-                    f"policy's own features); valid: {', '.join(valid)}"
+                    f"--methods {','.join(bad)}: not in the pixel setting (its critics are trained on frozen "
+                    f"features of the rollouts); valid: {', '.join(valid)}"
                 )
         preset = (QUICK if self.quick else FULL) | (QUICK_BY_SETTING if self.quick else FULL_BY_SETTING)[
             setting

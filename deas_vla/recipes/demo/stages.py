@@ -31,6 +31,12 @@ if TYPE_CHECKING:
 
 Settings = Callable[["DemoConfig"], dict[str, Any]]
 
+#: what the pixel critics read (``--critic-encoder``) -> the suffix of the embedding and critic
+#: folders: ``policy``, the base policy's own frozen features (``embed --encoder policy:<checkpoint>``,
+#: the folders every run has used); ``efficientnet-lite0``, frozen ImageNet EfficientNet-Lite0
+#: features of the camera (:mod:`deas_vla.embeddings.efficientnet`)
+CRITIC_ENCODERS: dict[str, str] = {"policy": "", "efficientnet-lite0": "_efficientnet_lite0"}
+
 
 # ---- what each stage's output depends on (each includes the stages before it) --------------------
 def env_settings(c: DemoConfig) -> dict[str, Any]:
@@ -52,10 +58,25 @@ def rollout_settings(c: DemoConfig) -> dict[str, Any]:
     return (bc_settings(c) if c.policy == "diffusion" else env_settings(c)) | {"episodes": c.episodes}
 
 
+def encoder_settings(c: DemoConfig) -> dict[str, Any]:
+    """The critics' features, recorded only when they are not the base policy's own, so a record
+    without the key means ``policy``."""
+    return {"critic_encoder": c.critic_encoder} if c.pixels and c.critic_encoder != "policy" else {}
+
+
+def encoder_suffix(c: DemoConfig) -> str:
+    """The suffix of the embedding and critic folders of ``--critic-encoder`` (``""`` for ``policy``)."""
+    return CRITIC_ENCODERS[c.critic_encoder] if c.pixels else ""
+
+
+def embedding_settings(c: DemoConfig) -> dict[str, Any]:
+    return rollout_settings(c) | encoder_settings(c)
+
+
 def critic_settings(c: DemoConfig) -> dict[str, Any]:
     # the critic seed is recorded only when it is not --seed, so a record without it means --seed
     seed = {"critic_seed": c.critic_seed} if c.critic_seed not in (None, c.seed) else {}
-    return rollout_settings(c) | seed | {
+    return embedding_settings(c) | seed | {
         "critic_steps": c.critic_steps,
         "critic_width": c.critic_width,
         "critic_depth": c.critic_depth,
@@ -83,8 +104,18 @@ class DemoRun:
 
     @property
     def embeddings(self) -> Path | None:
-        """The policy-feature cache the critics read (``--observation pixels``), else ``None``."""
-        return self.dir / "embeddings" if self.cfg.pixels else None
+        """The feature cache the critics read (``--observation pixels``), else ``None``."""
+        return self.dir / embeddings_folder(self.cfg) if self.cfg.pixels else None
+
+
+def embeddings_folder(c: DemoConfig) -> str:
+    """``embeddings`` (the base policy's features) or ``embeddings_<encoder>`` (``--critic-encoder``)."""
+    return "embeddings" + encoder_suffix(c)
+
+
+def _embed_label(c: DemoConfig) -> str:
+    features = "EfficientNet-Lite0 features" if encoder_suffix(c) else "policy features"
+    return f"embed rollouts ({features})"
 
 
 def _format(name: str | Callable[[DemoConfig], str], cfg: DemoConfig) -> str:
@@ -129,7 +160,8 @@ class CriticKind:
     the report; ``chunk``: it scores whole chunks of ``--horizon`` actions (else one action, H = 1);
     ``target``: ``v`` (DEAS's detached V, :func:`deas_vla.train.train_critic`) or ``qc`` (the max over
     the actor's chunks at s_(t+H), :mod:`deas_vla.recipes.qc`); ``folder`` and ``stage`` (its stage's
-    label) are formatted with the settings and ``h``, its horizon."""
+    label) are formatted with the settings and ``h``, its horizon; the folder ends in the
+    ``--critic-encoder`` suffix (:data:`CRITIC_ENCODERS`)."""
 
     name: str
     label: str
@@ -142,10 +174,11 @@ class CriticKind:
         return cfg.horizon if self.chunk else 1
 
     def folder_in(self, cfg: DemoConfig) -> str:
-        return self.folder.format(h=self.horizon(cfg))
+        return self.folder.format(h=self.horizon(cfg)) + encoder_suffix(cfg)
 
     def stage_in(self, cfg: DemoConfig) -> str:
-        return self.stage.format(h=self.horizon(cfg))
+        on = " on EfficientNet-Lite0 features" if encoder_suffix(cfg) else ""
+        return self.stage.format(h=self.horizon(cfg)) + on
 
     def settings(self, cfg: DemoConfig) -> dict[str, Any]:
         if self.target == "qc":  # no expectile: QC's target does not use V
@@ -194,7 +227,7 @@ def critic_train_config(
     cfg: DemoConfig, dataset: Path, out: Path, horizon: int, embeddings: Path | None = None
 ) -> Any:
     """The ``train-critic`` settings every demo critic shares (on the object poses, or on the
-    policy-feature cache ``embeddings``)."""
+    feature cache ``embeddings``)."""
     from deas_vla.train import TrainConfig
 
     widths = (cfg.critic_width,) * cfg.critic_depth
@@ -287,14 +320,19 @@ def score_stage(cfg: DemoConfig, dataset: Path, critic: Path, out: Path) -> Path
     return out
 
 
+def embed_spec(cfg: DemoConfig) -> str:
+    """The ``deas-vla embed --encoder`` spec of the features the pixel critics read."""
+    return f"policy:{cfg.run_dir / 'diffusion_policy'}" if cfg.critic_encoder == "policy" else cfg.critic_encoder
+
+
 def _embed(run: DemoRun) -> Path:
-    """The base policy's frozen features of every rollout frame, as ``deas-vla embed --encoder
-    policy:<checkpoint>`` writes them (resumed / reused)."""
+    """The frozen features of every rollout frame (the base policy's, or ``--critic-encoder``'s),
+    as ``deas-vla embed --encoder <spec>`` writes them (resumed / reused)."""
     from deas_vla.embeddings.cache import write_embedding_cache
     from deas_vla.embeddings.factory import encoder_from_spec
 
-    data, out = run.dir / "rollouts", run.dir / "embeddings"
-    encoder = encoder_from_spec(f"policy:{run.dir / 'diffusion_policy'}", dataset=str(data), device="cpu")
+    data, out = run.dir / "rollouts", run.dir / embeddings_folder(run.cfg)
+    encoder = encoder_from_spec(embed_spec(run.cfg), dataset=str(data), device="cpu")
     return write_embedding_cache(data, encoder, out, batch_size=64, resume=out.exists(), progress=run.cfg.progress)
 
 
@@ -559,9 +597,9 @@ STAGES: tuple[Stage, ...] = (
         done=_collected(lambda c: c.episodes),
     ),
     Stage(
-        "embeddings",
-        "embed rollouts (policy features)",
-        rollout_settings,
+        embeddings_folder,
+        _embed_label,
+        embedding_settings,
         _embed,
         needed=lambda c: c.pixels,
         done=lambda run, path: (path / "meta.json").is_file(),
@@ -609,8 +647,8 @@ def renamed_folders(cfg: DemoConfig) -> dict[str, str]:
     folder follows ``--horizon`` (``critic_h8``), and a run folder may hold it as ``critic_h16``
     at any horizon (:func:`~deas_vla.recipes.stage_cache.prepare_stages` moves it to the
     horizon's name when its recorded settings match)."""
-    deas = CRITICS["deas"].folder_in(cfg)
-    return {deas: "critic_h16"} if deas != "critic_h16" else {}
+    deas, before = CRITICS["deas"].folder_in(cfg), "critic_h16" + encoder_suffix(cfg)
+    return {deas: before} if deas != before else {}
 
 
 def run_stages(run: DemoRun, timer: StageTimer) -> None:

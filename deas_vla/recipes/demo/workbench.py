@@ -134,6 +134,11 @@ def build_workbench(spec: BenchSpec) -> Any:
 
     def encoder_for(critic: Any) -> Any:
         fp = critic.config.embedding_fingerprint or {}
+        # --critic-encoder efficientnet-lite0: rebuilt from the critic's record, on the CPU as the cache was embedded
+        if fp.get("source") == "efficientnet":
+            from deas_vla.embeddings.factory import encoder_from_fingerprint
+
+            return encoder_from_fingerprint(fp, device="cpu")
         if fp.get("source") != "policy":
             return None
         from deas_vla.embeddings.policy import PolicyEncoder
