@@ -234,6 +234,62 @@ def test_act_weighted_sampling_never_loads_a_zero_weight_frame(data, monkeypatch
     assert {"loss", "weights/ess", "batch/ess_fraction", "weights/mean", "frames_per_s"} <= set(scalars[-1])
 
 
+def test_dataset_share_sets_each_datasets_part_of_every_batch(data, monkeypatch, capsys):
+    """``--dataset-share 3 --dataset-share 1``: 75% of the drawn frames are the experts' whatever the
+    datasets' sizes (33 and 75 frames), and weights.json and the log say each dataset's share; a
+    share for a dataset with nothing to draw, or a count that does not match, is one error line."""
+    from deas_vla import finetune as ft
+    from deas_vla.cli import main
+
+    loaded = []
+    original = ft.FrameSource.__getitem__
+
+    def record(self, row):
+        loaded.append(int(row))
+        return original(self, row)
+
+    monkeypatch.setattr(ft.FrameSource, "__getitem__", record)
+    both = [str(data["experts"]), str(data["rollouts"])]
+    out = ft.finetune(
+        _cfg(
+            data,
+            dataset=both,
+            policy_config=str(data["act"]),
+            dataset_share=[3.0, 1.0],
+            cache_frames=False,
+            steps=20,
+            batch_size=32,
+            output=str(data["tmp"] / "share"),
+        )
+    )
+    from_experts = np.mean(np.asarray(loaded) < 10 + 12 + 11)
+    assert len(loaded) == 20 * 32 and abs(from_experts - 0.75) < 4 * np.sqrt(0.75 * 0.25 / len(loaded))
+    notes = json.loads((out / "weights.json").read_text())["datasets"]
+    assert [n["batch_share"] for n in notes] == [0.75, 0.25]
+    assert "each batch draws 75% from experts, 25% from rollouts" in capsys.readouterr().out
+    # without shares: in proportion to frames (x weights), as before
+    plain = ft.finetune(
+        _cfg(data, dataset=both, policy_config=str(data["act"]), steps=1, output=str(data["tmp"] / "no_share"))
+    )
+    notes = json.loads((plain / "weights.json").read_text())["datasets"]
+    assert [n["batch_share"] for n in notes] == pytest.approx([33 / 108, 75 / 108])
+    base = ["finetune", "--policy-config", str(data["act"]), "--no-progress", "--steps", "1"]
+    for flags, message in [
+        (["--dataset", both[0], "--dataset", both[1], "--dataset-share", "1"], "1 value(s) for 2 --dataset(s)"),
+        (["--dataset", both[0], "--dataset-share", "-1"], "finite numbers >= 0 with a positive sum"),
+        (
+            ["--dataset", both[0], "--dataset", both[1], "--scores", str(data["scores"]), "--mode",
+             "advantage-filtered", "--expert-weight", "0", "--dataset-share", "1", "--dataset-share", "1"],
+            f"gives --dataset {both[0]} 50% of each batch, but none of its frames can be drawn",
+        ),
+    ]:  # fmt: skip
+        target = data["tmp"] / f"share_bad_{len(flags)}"
+        assert main([*base, *flags, "--output", str(target)]) == 2, flags
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err[-1].startswith("error: ") and message in err[-1], (flags, err)
+        assert not (target / "model.safetensors").exists()
+
+
 # ---- from scratch, then fine-tuned from the checkpoint -----------------------------------------------
 def test_diffusion_from_scratch_then_awr_finetune_reloads_and_predicts(data):
     from safetensors.torch import load_file

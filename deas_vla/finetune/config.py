@@ -53,6 +53,11 @@ class FinetuneConfig:
         choices=FINETUNE_MODES,
     )
     expert_weight: float = option(1.0, help="weight of every frame of a dataset without scores")
+    dataset_share: list[float] = option(
+        [],
+        help="share of each batch drawn from each --dataset, one per --dataset in its order (repeatable; "
+        "normalised to sum 1; default: in proportion to each dataset's frames x weights)",
+    )
     weighting: str = option(
         "sample", help="weights act by sampling frames, or in the loss (reduction='none')", choices=WEIGHTINGS
     )
@@ -107,6 +112,17 @@ class FinetuneConfig:
         check_config(self)  # (before the (0, 1] check: advantage-conditioned labels need (0, 1))
         if self.positive_fraction is not None and not 0 < self.positive_fraction <= 1:
             raise DeasError(f"--positive-fraction must be in (0, 1], got {self.positive_fraction}")
+        if self.dataset_share:
+            if len(self.dataset_share) != len(self.dataset):
+                raise DeasError(
+                    f"--dataset-share: {len(self.dataset_share)} value(s) for {len(self.dataset)} --dataset(s); "
+                    "give one share per --dataset, in the same order"
+                )
+            bad = [x for x in self.dataset_share if not (math.isfinite(x) and x >= 0)]
+            if bad or not sum(self.dataset_share) > 0:
+                raise DeasError(
+                    f"--dataset-share must be finite numbers >= 0 with a positive sum, got {self.dataset_share}"
+                )
         if self.expert_weight < 0:
             raise DeasError(f"--expert-weight must be >= 0, got {self.expert_weight}")
         if self.mode not in FINETUNE_MODES:

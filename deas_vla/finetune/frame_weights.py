@@ -54,7 +54,9 @@ def frame_weights(cfg: FinetuneConfig, datasets: list[Any], drop_last: int) -> F
             f"--expert-weight {cfg.expert_weight}): nothing to train on"
         )
     scaled = scale_to_unit(weights)
-    sample_p = scaled if cfg.weighting == "sample" else drawable.astype(np.float64)
+    ends = np.cumsum([len(m) for m in masks])
+    pieces = np.split(scaled, ends[:-1]) if cfg.weighting == "sample" else [m.astype(np.float64) for m in masks]
+    sample_p = batch_mass(cfg, pieces, notes)
     cdf = np.cumsum(sample_p)
     if not (np.isfinite(cdf[-1]) and cdf[-1] > 0):
         raise DeasError(
@@ -74,6 +76,28 @@ def frame_weights(cfg: FinetuneConfig, datasets: list[Any], drop_last: int) -> F
         stats=stats,
         notes=notes,
     )
+
+
+def batch_mass(cfg: FinetuneConfig, drawn: list[np.ndarray], notes: list[dict[str, Any]]) -> np.ndarray:
+    """The sampling mass of every frame, ``(N,)``, from each dataset's ``(N_k,)`` draw weights (at
+    most 1 each): as they are, or rescaled so dataset ``k`` gets ``--dataset-share`` ``s_k / sum(s)`` of it. Each
+    dataset's resulting share is added to its entry of ``notes`` (``batch_share``)."""
+    totals = np.array([float(d.sum()) for d in drawn])
+    if cfg.dataset_share:
+        shares = np.asarray(cfg.dataset_share, dtype=np.float64) / float(np.sum(cfg.dataset_share))
+        for k, (share, total) in enumerate(zip(shares, totals, strict=True)):
+            if share > 0 and not total > 0:
+                raise DeasError(
+                    f"--dataset-share gives --dataset {cfg.dataset[k]} {share:.0%} of each batch, but none of "
+                    f"its frames can be drawn under --mode {cfg.mode}"
+                )
+        scale = np.divide(shares, totals, out=np.zeros_like(shares), where=totals > 0)
+        drawn = [d * c for d, c in zip(drawn, scale, strict=True)]
+        totals = totals * scale
+    for note, total in zip(notes, totals, strict=True):
+        note["batch_share"] = float(total / totals.sum()) if totals.sum() > 0 else 0.0
+    mass = np.concatenate(drawn)
+    return scale_to_unit(mass) if cfg.dataset_share else mass
 
 
 def scale_to_unit(weights: np.ndarray) -> np.ndarray:

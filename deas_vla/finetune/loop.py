@@ -136,7 +136,8 @@ def _describe(cfg: FinetuneConfig, fw: FrameWeights, num_datasets: int) -> str:
     return (
         f"deas-vla: {s['frames']} frames in {num_datasets} dataset(s), mode {cfg.mode} by {cfg.weighting}: "
         f"weights mean {s['mean']:.3g} max {s['max']:.3g}, {s['zero_fraction']:.1%} zero, "
-        f"effective sample size {s['ess']:.0f} ({s['ess_fraction']:.1%})"
+        f"effective sample size {s['ess']:.0f} ({s['ess_fraction']:.1%}); each batch draws "
+        + ", ".join(f"{n['batch_share']:.0%} from {Path(n['dataset']).name}" for n in fw.notes if "batch_share" in n)
     )
 
 
