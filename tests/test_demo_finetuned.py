@@ -49,7 +49,7 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     from deas_vla.recipes.demo.cli import demo_command, run_demo
     from deas_vla.score import read_scores
 
-    cfg = _cfg(tmp_path, rounds=2)
+    cfg = _cfg(tmp_path, rounds=2, finetune_demo_share=0.25)
     assert "--rounds 2" in demo_command(cfg)
     out = run_demo(cfg)
     run = out["run_dir"]
@@ -65,6 +65,10 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
         assert info["from"] == str(run / "diffusion_policy") and info["mode"] == mode, folder
         assert (run / folder / "model.safetensors").is_file()
     assert json.loads((run / "policy_awr" / "train_info.json").read_text())["scores"] == [str(run / "scores")]
+    # --finetune-demo-share: a quarter of every batch from the demos, whatever the datasets' sizes
+    for folder in ("policy_awr", "policy_bc_all"):
+        shares = json.loads((run / folder / "train_info.json").read_text())["batch_shares"]
+        assert shares == pytest.approx([0.25, 0.75]), folder
     scores = read_scores(run / "scores")
     assert scores.num_frames == load_rollouts(run / "rollouts").num_frames
     # the QC critic's policy chunks come from the actor (bc-all)

@@ -77,6 +77,7 @@ def test_method_table_costs_and_selection() -> None:
     assert list(METHODS) == [
         "base",
         "filtered-bc",
+        "filtered-bc-lerobot",
         "bc-all",
         "awr",
         "advantage-conditioned",
@@ -90,7 +91,7 @@ def test_method_table_costs_and_selection() -> None:
         "finetuned-deas",
     ]
     costs = {m.name: m.cost(10) for m in METHODS.values()}
-    one_x = ["base", "filtered-bc", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
+    one_x = ["base", "filtered-bc", "filtered-bc-lerobot", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
     assert [n for n, c in costs.items() if c == 1] == one_x
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
     # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy
@@ -175,7 +176,7 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
     [
         (
             ["--methods", "base,nope"],
-            "error: unknown method 'nope' in --methods; valid: base, filtered-bc, bc-all",
+            "error: unknown method 'nope' in --methods; valid: base, filtered-bc, filtered-bc-lerobot, bc-all",
         ),
         (["--rounds", "0"], "error: --rounds must be >= 1, got 0"),
         (["--rounds", "2"], "error: --rounds 2 needs --policy diffusion --observation state"),
@@ -188,6 +189,7 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
         (["--methods", "awr"], "error: --methods awr: fine-tuned methods need --policy diffusion"),
         (["--methods", "finetuned"], "error: --methods finetuned: evaluated by --rounds only"),
         (["--policy", "diffusion", "--finetune-steps", "0"], "error: --finetune-steps must be >= 1, got 0"),
+        (["--policy", "diffusion", "--finetune-demo-share", "1"], "error: --finetune-demo-share must be in (0, 1)"),
         (["--qc-samples", "0"], "error: --qc-samples must be >= 1, got 0"),
         (["--expectile", "1"], "error: --expectile must be in (0, 1), got 1.0"),
         (["--max-steps", "-5"], "error: --max-steps must be > --horizon (16)"),

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import copy
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -450,6 +451,15 @@ def test_the_demo_builds_the_new_methods_from_their_own_stages():
     # distill's data depends on N (best-of-N at collection), the conditioned policy on the DEAS critic
     assert settings["policy_distill"]["n"] == settings["guided_rollouts"]["n"] == cfg.n
     assert settings["policy_advantage_conditioned"]["horizon"] == cfg.horizon
+    anchor = DemoConfig(policy="diffusion", quick=True, methods=("filtered-bc", "filtered-bc-lerobot")).resolved()
+    both = stage_settings(anchor)
+    # the anchor trains on filtered-bc's data by lerobot-train; filtered-bc's own settings are unchanged
+    assert both["policy_filtered_bc_lerobot"] == both["policy_filtered_bc"] | {"trainer": "lerobot-train"}
+    assert policy_sources(anchor)["filtered-bc-lerobot"].endswith("policy_filtered_bc_lerobot")
+    # --finetune-demo-share: every fine-tune's data depends on it; left out, the settings are as before
+    shared = DemoConfig(policy="diffusion", quick=True, methods=("awr",), finetune_demo_share=0.5).resolved()
+    plain = DemoConfig(policy="diffusion", quick=True, methods=("awr",)).resolved()
+    assert stage_settings(shared)["policy_awr"] == stage_settings(plain)["policy_awr"] | {"finetune_demo_share": 0.5}
     scripted = DemoConfig(policy="scripted", quick=True, methods=("distill",))
     with pytest.raises(DeasError, match="fine-tuned methods need --policy diffusion"):
         scripted.resolved()
@@ -470,3 +480,35 @@ def test_the_labels_score_writes_follow_the_quantile_asked_for(ft_data):
         positive = np.asarray(columns["advantage_positive"], dtype=bool)
         assert positive.sum() == np.ceil(p * len(adv))
         assert adv[positive].min() > adv[~positive].max()
+
+
+def test_the_lerobot_train_anchor_fine_tunes_the_base_with_lerobots_own_loop(ft_data, tmp_path):
+    """``filtered-bc-lerobot``'s trainer runs the real ``lerobot-train --policy.path=<base>`` on the
+    merged datasets: a LeRobot checkpoint with LeRobot's choice of statistics (the merged data's,
+    not the base's); a run that fails is one error naming its log, with nothing left at the output."""
+    from safetensors.torch import load_file
+
+    from deas_vla.recipes.demo.diffusion import TRAIN_INFO, DiffusionChunkPolicy, train_policy_lerobot
+
+    d = ft_data
+    out = train_policy_lerobot(
+        tmp_path / "anchor", [d["experts"], d["rollouts"]], 2, policy=d["base"], lr=1e-4, batch_size=8
+    )
+    info = json.loads((out / TRAIN_INFO).read_text())
+    assert info["trainer"] == "lerobot-train" and info["frames"] == 10 + 12 + 12 + 14 + 9 + 16
+    assert not (tmp_path / "anchor_lerobot_train").exists() and (tmp_path / "anchor_lerobot_train.log").is_file()
+
+    def stats(folder):
+        (f,) = Path(folder).glob("policy_preprocessor_step_*_normalizer_processor.safetensors")
+        return load_file(f)
+
+    ours, theirs = stats(d["base"]), stats(out)
+    merged = json.loads((Path(info["merged"]) / "meta" / "stats.json").read_text())
+    for key in ("action.mean", "observation.state.mean"):
+        torch.testing.assert_close(theirs[key], torch.tensor(merged[key.rsplit(".", 1)[0]]["mean"]).float())
+        assert not torch.equal(ours[key], theirs[key])  # recomputed on the merged data, not the base's
+    loaded = DiffusionChunkPolicy(out)  # LeRobot's from_pretrained + make_pre_post_processors
+    assert loaded.policy.config.type == "diffusion"
+    with pytest.raises(DeasError, match=r"lerobot-train exited with .*log: .*broken_lerobot_train\.log"):
+        train_policy_lerobot(tmp_path / "broken", [d["experts"]], 2, policy=tmp_path / "missing", lr=1e-4)
+    assert not (tmp_path / "broken").exists()

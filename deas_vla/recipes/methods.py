@@ -72,6 +72,13 @@ METHODS: dict[str, Method] = {
             "(the paper's Filtered BC)",
         ),
         Method(
+            "filtered-bc-lerobot",
+            "Filtered BC (lerobot-train)",
+            policy="filtered-bc-lerobot",
+            description="filtered-bc's data, fine-tuned by LeRobot's own lerobot-train --policy.path=<base> "
+            "(same steps, batch size, lr; its statistics and sampler): the anchor for the library's loop",
+        ),
+        Method(
             "bc-all",
             "BC on demos + all rollouts",
             policy="bc-all",

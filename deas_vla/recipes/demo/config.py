@@ -135,6 +135,11 @@ class DemoConfig(ExecutorOptions):
     bc_steps: int | None = option(None, help="diffusion BC gradient steps (quick 3000, quick pixels 4000, full 4000; full pixels 6000)")
     finetune_steps: int | None = option(None, help="fine-tuning gradient steps (quick and full 2000)")
     finetune_lr: float = option(3e-4, help="fine-tuning learning rate (the base trains at 1e-3)")
+    finetune_demo_share: float | None = option(
+        None,
+        help="share of each fine-tuning batch drawn from the BC demos, in (0, 1) (finetune --dataset-share; "
+        "default: in proportion to frames, so the demos are 11%% of bc-all's and awr's batches)",
+    )
     critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000, full diffusion 1000)")
     critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")
     critic_depth: int | None = option(None, help="critic MLP depth (quick and full 3)")
@@ -274,6 +279,8 @@ class DemoConfig(ExecutorOptions):
             raise DeasError(f"--expectile must be in (0, 1), got {out.expectile}")
         if not 0 < out.finetune_lr <= 1:
             raise DeasError(f"--finetune-lr must be in (0, 1], got {out.finetune_lr}")
+        if out.finetune_demo_share is not None and not 0 < out.finetune_demo_share < 1:
+            raise DeasError(f"--finetune-demo-share must be in (0, 1), got {out.finetune_demo_share}")
         if pixels and out.camera_size < 32:
             raise DeasError(
                 f"--camera-size must be >= 32 (lerobot's video encoder needs it), got {out.camera_size}"

@@ -118,10 +118,12 @@ def train_policy(
     batch_size: int = 64,
     seed: int = 0,
     progress: bool = True,
+    dataset_share: Sequence[float] = (),
 ) -> Path:
     """Train with :func:`deas_vla.finetune.finetune` (weights by sampling) from a checkpoint
     (``policy``) or a fresh config (``policy_config``) on the mixed ``datasets``; frames of a
-    dataset without ``scores`` weigh 1. A finished folder (``train_info.json``) is returned as it
+    dataset without ``scores`` weigh 1; ``dataset_share``: each dataset's share of every batch
+    (``finetune --dataset-share``; empty: in proportion to frames x weights). A finished folder (``train_info.json``) is returned as it
     is; an interrupted one resumes from its newest checkpoint. Returns the LeRobot checkpoint folder."""
     from deas_vla.finetune import CONFIG_FILE, WEIGHTS_FILE, FinetuneConfig, finetune
 
@@ -134,6 +136,7 @@ def train_policy(
         policy_config=None if policy_config is None else str(policy_config),
         scores=[str(s) for s in scores],
         mode=mode,
+        dataset_share=[float(x) for x in dataset_share],
         steps=steps,
         batch_size=batch_size,
         lr=lr,
@@ -153,11 +156,81 @@ def train_policy(
         "mode": mode,
         "steps": steps,
         "from": "config" if policy is None else str(policy),
+        "batch_shares": [n.get("batch_share") for n in weights["datasets"] if "dataset" in n],
         "frames": weights["stats"]["frames"],
         "ess_fraction": weights["stats"].get("ess_fraction"),
         "zero_fraction": weights["stats"].get("zero_fraction"),
     }
     (out / TRAIN_INFO).write_text(json.dumps(info, indent=2))
+    return out
+
+
+def train_policy_lerobot(
+    output: str | Path,
+    datasets: Sequence[str | Path],
+    steps: int,
+    *,
+    policy: str | Path,
+    lr: float,
+    batch_size: int = 64,
+    seed: int = 0,
+) -> Path:
+    """Fine-tune the checkpoint ``policy`` with LeRobot's own ``lerobot-train`` (the anchor rows
+    of the demo's table, ``filtered-bc-lerobot``): the ``datasets`` merged into one first (LeRobot's
+    ``merge_datasets``, next to ``output``), then ``lerobot-train --policy.path=policy`` with the
+    same steps, batch size, learning rate and seed as :func:`train_policy`, and LeRobot's own
+    choices otherwise (normalisation statistics of the merged data, its sampler, the policy's
+    scheduler preset). Its ``checkpoints/last/pretrained_model`` becomes ``output``; an
+    interrupted run starts again (its log is kept next to ``output``). Returns ``output``."""
+    import shutil
+    import subprocess
+    import sys
+
+    from deas_vla.errors import DeasError
+    from deas_vla.recipes.rollouts import merged_dataset
+
+    out = Path(output)
+    if (out / TRAIN_INFO).is_file():
+        return out
+    merged = merged_dataset(datasets, out.with_name(out.name + "_data"))
+    work = out.with_name(out.name + "_lerobot_train")
+    log = out.with_name(out.name + "_lerobot_train.log")
+    if work.exists():
+        shutil.rmtree(work)
+    cmd = [
+        sys.executable, "-m", "lerobot.scripts.lerobot_train",
+        f"--policy.path={policy}", "--policy.device=cpu", f"--policy.optimizer_lr={lr}",
+        "--policy.push_to_hub=false", f"--dataset.repo_id=local/{merged.name}", f"--dataset.root={merged}",
+        f"--steps={steps}", f"--batch_size={batch_size}", "--num_workers=0", f"--save_freq={steps}",
+        f"--log_freq={max(1, min(50, steps))}", "--wandb.enable=false", f"--output_dir={work}", f"--seed={seed}",
+    ]  # fmt: skip
+    with open(log, "w") as f:
+        done = subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT, check=False)
+    made = work / "checkpoints" / "last" / "pretrained_model"
+    if done.returncode != 0 or not (made / "model.safetensors").is_file():
+        tail = log.read_text(errors="replace").strip().splitlines()[-3:]
+        raise DeasError(
+            f"lerobot-train exited with {done.returncode} fine-tuning {policy} on {merged} "
+            f"(log: {log}): {' / '.join(tail)}"
+        )
+    tmp = out.with_name(out.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    shutil.copytree(made, tmp)
+    info = {
+        "datasets": [str(d) for d in datasets],
+        "merged": str(merged),
+        "trainer": "lerobot-train",
+        "mode": "bc",
+        "steps": steps,
+        "from": str(policy),
+        "frames": json.loads((merged / "meta" / "info.json").read_text())["total_frames"],
+    }
+    (tmp / TRAIN_INFO).write_text(json.dumps(info, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    tmp.replace(out)
+    shutil.rmtree(work)
     return out
 
 

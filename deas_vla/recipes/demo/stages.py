@@ -85,7 +85,8 @@ def critic_settings(c: DemoConfig) -> dict[str, Any]:
 
 
 def finetune_settings(c: DemoConfig) -> dict[str, Any]:
-    return {"finetune_steps": c.finetune_steps, "finetune_lr": c.finetune_lr}
+    share = {} if c.finetune_demo_share is None else {"finetune_demo_share": c.finetune_demo_share}
+    return {"finetune_steps": c.finetune_steps, "finetune_lr": c.finetune_lr} | share
 
 
 # ---- the records ------------------------------------------------------------------------------------
@@ -506,6 +507,8 @@ def _finetune(data: Callable[[DemoRun], dict[str, Any]], mode: str, folder: str,
 
     cfg = run.cfg
     out = run.dir / folder
+    inputs = data(run)
+    share = cfg.finetune_demo_share
     train_policy(
         out,
         mode=mode,
@@ -514,9 +517,26 @@ def _finetune(data: Callable[[DemoRun], dict[str, Any]], mode: str, folder: str,
         lr=cfg.finetune_lr,
         seed=cfg.seed,
         progress=cfg.progress,
-        **data(run),
+        # the demos come first; a share only matters when something is mixed with them
+        dataset_share=(share, 1 - share) if share is not None and len(inputs["datasets"]) == 2 else (),
+        **inputs,
     )
     return _train_info(out)
+
+
+def _lerobot_train(data: Callable[[DemoRun], dict[str, Any]], mode: str, folder: str, run: DemoRun) -> dict[str, Any]:
+    from deas_vla.recipes.demo.diffusion import train_policy_lerobot
+
+    cfg = run.cfg
+    out = run.dir / folder
+    train_policy_lerobot(
+        out, steps=cfg.finetune_steps, policy=run.dir / "diffusion_policy", lr=cfg.finetune_lr, seed=cfg.seed, **data(run)
+    )
+    return _train_info(out)
+
+
+#: who runs a fine-tune stage: the library's ``finetune``, or LeRobot's ``lerobot-train`` (BC only)
+TRAINERS = {"deas-vla": _finetune, "lerobot-train": _lerobot_train}
 
 
 def finetune_stage(
@@ -526,23 +546,25 @@ def finetune_stage(
     critic: str | None = None,
     extra: Sequence[tuple[str, Settings]] = (),
     more: Settings | None = None,
+    trainer: str = "deas-vla",
 ) -> Stage:
     """The stage of the fine-tuned policy ``policy``: ``finetune`` (``mode``) from the base
     checkpoint on ``data(run)`` (``datasets``, ``scores``: the arguments of
     :func:`~deas_vla.recipes.demo.diffusion.train_policy`); ``critic``: the critic kind its data
     depends on; ``extra``: the folders ``data`` writes, with what they depend on; ``more``: further
-    settings its data depends on."""
+    settings its data depends on; ``trainer``: a key of :data:`TRAINERS`."""
     folder = "policy_" + policy.replace("-", "_")
 
     def settings(c: DemoConfig) -> dict[str, Any]:
         base = CRITICS[critic].settings(c) if critic else rollout_settings(c)
-        return base | finetune_settings(c) | (more(c) if more else {})
+        by = {} if trainer == "deas-vla" else {"trainer": trainer}
+        return base | finetune_settings(c) | (more(c) if more else {}) | by
 
     return Stage(
         folder=folder,
-        label=f"fine-tune {policy}",
+        label=f"fine-tune {policy}" + ("" if trainer == "deas-vla" else f" ({trainer})"),
         settings=settings,
-        run=partial(_finetune, data, mode, folder),
+        run=partial(TRAINERS[trainer], data, mode, folder),
         needed=lambda c: policy in c.policies_needed(),
         done=_trained,
         extra=tuple(extra),
@@ -607,6 +629,12 @@ STAGES: tuple[Stage, ...] = (
     critic_stage("deas"),
     critic_stage("h1"),
     finetune_stage("filtered-bc", demos_and_successes, extra=(("rollouts_success", rollout_settings),)),
+    finetune_stage(
+        "filtered-bc-lerobot",
+        demos_and_successes,
+        trainer="lerobot-train",
+        extra=(("rollouts_success", rollout_settings),),
+    ),
     finetune_stage("bc-all", demos_and_rollouts),
     finetune_stage(
         "awr", demos_and_deas_weighted_rollouts, mode="awr", critic="deas", extra=(("scores", CRITICS["deas"].settings),)
