@@ -266,6 +266,10 @@ def test_dataset_share_sets_each_datasets_part_of_every_batch(data, monkeypatch,
     assert len(loaded) == 20 * 32 and abs(from_experts - 0.75) < 4 * np.sqrt(0.75 * 0.25 / len(loaded))
     notes = json.loads((out / "weights.json").read_text())["datasets"]
     assert [n["batch_share"] for n in notes] == [0.75, 0.25]
+    # the effective sample size is that of the draws: 33 frames at 0.75 / 33 each, 75 at 0.25 / 75
+    p = np.r_[np.full(33, 0.75 / 33), np.full(75, 0.25 / 75)]
+    stats = json.loads((out / "weights.json").read_text())["stats"]
+    assert stats["ess"] == pytest.approx(p.sum() ** 2 / (p**2).sum())
     assert "each batch draws 75% from experts, 25% from rollouts" in capsys.readouterr().out
     # without shares: in proportion to frames (x weights), as before
     plain = ft.finetune(

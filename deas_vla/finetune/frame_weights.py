@@ -17,7 +17,13 @@ import torch
 from deas_vla.errors import DeasError
 from deas_vla.finetune.config import FinetuneConfig
 from deas_vla.finetune.data import dataset_index, episode_tail_mask
-from deas_vla.weights import DEFAULT_MAX_WEIGHT, advantage_filtered_weights, awr_weights, weight_stats
+from deas_vla.weights import (
+    DEFAULT_MAX_WEIGHT,
+    advantage_filtered_weights,
+    awr_weights,
+    effective_sample_size,
+    weight_stats,
+)
 
 
 @dataclass
@@ -68,6 +74,10 @@ def frame_weights(cfg: FinetuneConfig, datasets: list[Any], drop_last: int) -> F
         "frames": int(len(weights)),
         "drawn_frames": int(drawable.sum()),
     }
+    if cfg.dataset_share:  # the shares change how often each frame is drawn: the ESS is of that
+        effective = sample_p * (scaled if cfg.weighting == "loss" else 1.0)
+        ess = effective_sample_size(effective[drawable])
+        stats.update(ess=ess, ess_fraction=ess / max(int(drawable.sum()), 1))
     return FrameWeights(
         weights=weights,
         drawable=drawable,
