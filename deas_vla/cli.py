@@ -199,6 +199,22 @@ def parse(argv: list[str] | None = None) -> tuple[Command, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """``deas-vla <command> ...``: the command's exit status (2 and one ``error:`` line on bad input).
+
+    As the program of a multi-process launch (``accelerate launch``: ``WORLD_SIZE`` > 1, ``argv``
+    from the command line), the process ends with ``os._exit`` once its output is flushed: every
+    file was written and closed by then, and the interpreter's own teardown could still abort the
+    rank in a C++ thread of the process group ("terminate called without an active exception"),
+    turning a finished run into a failed launch."""
+    status = _main(argv)
+    if argv is None and int(os.environ.get("WORLD_SIZE", "1") or 1) > 1:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(status)
+    return status
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     try:
         parser = build_parser(_first_word(argv))

@@ -558,6 +558,8 @@ def _train(cfg: TrainConfig, run: RunFolder, accelerator, rollouts: Rollouts | N
         log(summary_line(public, plot))
         scalars_log.close()
     accelerator.wait_for_everyone()
+    # a process group left to the interpreter's exit can abort a rank there (gloo's threads)
+    accelerator.end_training()
     return out
 
 

@@ -18,6 +18,14 @@ pytestmark = pytest.mark.slow
 ACCELERATE = Path(sys.executable).with_name("accelerate")
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def _launch(cwd: Path, *flags: str) -> str:
     # accelerate 1.x starts CPU processes through its torchrun path: --multi_gpu with ACCELERATE_USE_CPU=1
     cmd = [
@@ -32,6 +40,8 @@ def _launch(cwd: Path, *flags: str) -> str:
         "no",
         "--dynamo_backend",
         "no",
+        "--main_process_port",
+        str(_free_port()),  # not torchrun's default 29500, which another run on the machine may hold
         "-m",
         "deas_vla.cli",
         "train-critic",

@@ -251,6 +251,8 @@ def _finetune(cfg: FinetuneConfig, run: RunFolder, accelerator: Any) -> None:
             _save_final(core, pre, post, out)
         scalars_log.close()
     accelerator.wait_for_everyone()
+    # a process group left to the interpreter's exit can abort a rank there (gloo's threads)
+    accelerator.end_training()
 
 
 # ---- checkpoints ------------------------------------------------------------------------------------
