@@ -78,6 +78,7 @@ def test_method_table_costs_and_selection() -> None:
         "base",
         "filtered-bc",
         "filtered-bc-lerobot",
+        "bc-demos",
         "bc-all",
         "awr",
         "advantage-conditioned",
@@ -91,7 +92,7 @@ def test_method_table_costs_and_selection() -> None:
         "finetuned-deas",
     ]
     costs = {m.name: m.cost(10) for m in METHODS.values()}
-    one_x = ["base", "filtered-bc", "filtered-bc-lerobot", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
+    one_x = ["base", "filtered-bc", "filtered-bc-lerobot", "bc-demos", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
     assert [n for n, c in costs.items() if c == 1] == one_x
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
     # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy
@@ -176,7 +177,7 @@ def test_policy_chunk_table_batched_and_frame_by_frame() -> None:
     [
         (
             ["--methods", "base,nope"],
-            "error: unknown method 'nope' in --methods; valid: base, filtered-bc, filtered-bc-lerobot, bc-all",
+            "error: unknown method 'nope' in --methods; valid: base, filtered-bc, filtered-bc-lerobot, bc-demos, bc-all",
         ),
         (["--rounds", "0"], "error: --rounds must be >= 1, got 0"),
         (["--rounds", "2"], "error: --rounds 2 needs --policy diffusion --observation state"),

@@ -456,6 +456,13 @@ def test_the_demo_builds_the_new_methods_from_their_own_stages():
     # the anchor trains on filtered-bc's data by lerobot-train; filtered-bc's own settings are unchanged
     assert both["policy_filtered_bc_lerobot"] == both["policy_filtered_bc"] | {"trainer": "lerobot-train"}
     assert policy_sources(anchor)["filtered-bc-lerobot"].endswith("policy_filtered_bc_lerobot")
+    # the control bc-demos trains on the demos alone: it depends on the base, not on the rollouts
+    control = stage_settings(DemoConfig(policy="diffusion", quick=True, methods=("bc-demos",)).resolved())
+    assert control["policy_bc_demos"] == control["diffusion_policy"] | {
+        "finetune_steps": 2000,
+        "finetune_lr": 3e-4,
+    }
+    assert "episodes" not in control["policy_bc_demos"] and "episodes" in control["rollouts"]
     # --finetune-demo-share: every fine-tune's data depends on it; left out, the settings are as before
     shared = DemoConfig(policy="diffusion", quick=True, methods=("awr",), finetune_demo_share=0.5).resolved()
     plain = DemoConfig(policy="diffusion", quick=True, methods=("awr",)).resolved()

@@ -79,6 +79,13 @@ METHODS: dict[str, Method] = {
             "(same steps, batch size, lr; its statistics and sampler): the anchor for the library's loop",
         ),
         Method(
+            "bc-demos",
+            "BC on the demos alone (fine-tuned)",
+            policy="bc-demos",
+            description="the base policy fine-tuned by BC on its own BC demos alone, the same steps as every "
+            "fine-tune: the control that says what more training gives without any rollout",
+        ),
+        Method(
             "bc-all",
             "BC on demos + all rollouts",
             policy="bc-all",

@@ -12,8 +12,10 @@ Base policies: ``scripted`` (the noisy reach-grasp-lift program of
 own seeds, then rolled out itself to make the critics' data, as a fine-tuned VLA would be. With
 ``diffusion`` the paper's VLA protocol follows: the rollouts are scored by the DEAS critic
 (``deas-vla score``) and the base policy is fine-tuned (``deas-vla finetune``) into ``bc-all``
-(demos + all rollouts: the RL methods' actor), ``filtered-bc`` (demos + successful rollouts) and
-``awr`` (demos + rollouts weighted by the critic's advantages). ``--observation pixels``: the
+(demos + all rollouts: the RL methods' actor), ``filtered-bc`` (demos + successful rollouts),
+``awr`` (demos + rollouts weighted by the critic's advantages) and the others of the method table;
+``bc-demos`` (the same steps on the demos alone) is the control that says what more training of the
+base gives without any rollout. ``--observation pixels``: the
 diffusion policy sees one camera + proprioception, and the critics are trained on its frozen
 features (``deas-vla embed --encoder policy:<checkpoint>``) or, with ``--critic-encoder efficientnet-lite0``,
 on frozen ImageNet EfficientNet-Lite0 features of the camera. ``--rounds K``: each later round

@@ -138,7 +138,7 @@ class DemoConfig(ExecutorOptions):
     finetune_demo_share: float | None = option(
         None,
         help="share of each fine-tuning batch drawn from the BC demos, in (0, 1) (finetune --dataset-share; "
-        "default: in proportion to frames, so the demos are 11%% of bc-all's and awr's batches)",
+        "default: in proportion to frames, so the demos are 9%% of bc-all's and awr's batches in the quick setting)",
     )
     critic_steps: int | None = option(None, help="critic gradient steps (quick 1000, full 3000, full diffusion 1000)")
     critic_width: int | None = option(None, help="critic MLP width (quick and full 256)")

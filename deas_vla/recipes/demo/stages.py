@@ -452,6 +452,11 @@ def demos_and_rollouts(run: DemoRun) -> dict[str, Any]:
     return {"datasets": [run.dir / "bc_demos", run.dir / "rollouts"]}
 
 
+def demos_only(run: DemoRun) -> dict[str, Any]:
+    """``finetune`` data of ``bc-demos``: the BC demos alone, the base's own training data."""
+    return {"datasets": [run.dir / "bc_demos"]}
+
+
 def demos_and_successes(run: DemoRun) -> dict[str, Any]:
     """``finetune`` data: the BC demos + the successful rollouts (the demos alone where none succeeded)."""
     from deas_vla.recipes.rollouts import any_success, successful_episodes
@@ -547,16 +552,19 @@ def finetune_stage(
     extra: Sequence[tuple[str, Settings]] = (),
     more: Settings | None = None,
     trainer: str = "deas-vla",
+    after: Settings = rollout_settings,
 ) -> Stage:
     """The stage of the fine-tuned policy ``policy``: ``finetune`` (``mode``) from the base
     checkpoint on ``data(run)`` (``datasets``, ``scores``: the arguments of
     :func:`~deas_vla.recipes.demo.diffusion.train_policy`); ``critic``: the critic kind its data
     depends on; ``extra``: the folders ``data`` writes, with what they depend on; ``more``: further
-    settings its data depends on; ``trainer``: a key of :data:`TRAINERS`."""
+    settings its data depends on; ``trainer``: a key of :data:`TRAINERS`; ``after``: the settings of
+    the stage its data comes from when ``critic`` is not given (the rollouts', or the base's for data
+    without rollouts)."""
     folder = "policy_" + policy.replace("-", "_")
 
     def settings(c: DemoConfig) -> dict[str, Any]:
-        base = CRITICS[critic].settings(c) if critic else rollout_settings(c)
+        base = CRITICS[critic].settings(c) if critic else after(c)
         by = {} if trainer == "deas-vla" else {"trainer": trainer}
         return base | finetune_settings(c) | (more(c) if more else {}) | by
 
@@ -635,6 +643,7 @@ STAGES: tuple[Stage, ...] = (
         trainer="lerobot-train",
         extra=(("rollouts_success", rollout_settings),),
     ),
+    finetune_stage("bc-demos", demos_only, after=bc_settings),
     finetune_stage("bc-all", demos_and_rollouts),
     finetune_stage(
         "awr", demos_and_deas_weighted_rollouts, mode="awr", critic="deas", extra=(("scores", CRITICS["deas"].settings),)
