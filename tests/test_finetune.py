@@ -190,18 +190,26 @@ def test_frequencies_follow_the_weights_and_zero_weight_is_never_drawn():
     assert not torch.equal(step_batch(cdf, 64, 5, 17), step_batch(cdf, 64, 5, 18))
 
 
-def test_act_weighted_sampling_never_loads_a_zero_weight_frame(data, monkeypatch):
+@pytest.fixture
+def loaded(monkeypatch) -> list[int]:
+    """Every dataset row ``finetune`` loads, in order (``FrameSource.__getitem__`` recorded)."""
+    from deas_vla.finetune import FrameSource
+
+    rows: list[int] = []
+    original = FrameSource.__getitem__
+
+    def record(self, row):
+        rows.append(int(row))
+        return original(self, row)
+
+    monkeypatch.setattr(FrameSource, "__getitem__", record)
+    return rows
+
+
+def test_act_weighted_sampling_never_loads_a_zero_weight_frame(data, loaded):
     """ACT from scratch on experts (weight 0) + rollouts (advantage-filtered): count every frame loaded."""
     from deas_vla import finetune as ft
 
-    loaded = []
-    original = ft.FrameSource.__getitem__
-
-    def record(self, row):
-        loaded.append(int(row))
-        return original(self, row)
-
-    monkeypatch.setattr(ft.FrameSource, "__getitem__", record)
     out = ft.finetune(
         _cfg(
             data,
@@ -234,21 +242,13 @@ def test_act_weighted_sampling_never_loads_a_zero_weight_frame(data, monkeypatch
     assert {"loss", "weights/ess", "batch/ess_fraction", "weights/mean", "frames_per_s"} <= set(scalars[-1])
 
 
-def test_dataset_share_sets_each_datasets_part_of_every_batch(data, monkeypatch, capsys):
+def test_dataset_share_sets_each_datasets_part_of_every_batch(data, loaded, capsys):
     """``--dataset-share 3 --dataset-share 1``: 75% of the drawn frames are the experts' whatever the
     datasets' sizes (33 and 75 frames), and weights.json and the log say each dataset's share; a
     share for a dataset with nothing to draw, or a count that does not match, is one error line."""
     from deas_vla import finetune as ft
     from deas_vla.cli import main
 
-    loaded = []
-    original = ft.FrameSource.__getitem__
-
-    def record(self, row):
-        loaded.append(int(row))
-        return original(self, row)
-
-    monkeypatch.setattr(ft.FrameSource, "__getitem__", record)
     both = [str(data["experts"]), str(data["rollouts"])]
     out = ft.finetune(
         _cfg(
@@ -668,10 +668,10 @@ def test_weight_statistics_and_sampling_stay_finite_and_exact_for_huge_weights()
 
 
 @pytest.mark.parametrize("case", ["weight_awr_1e308", "expert_weight_1e307"])
-def test_huge_weights_sample_by_the_weights_and_report_finite_statistics(data, case, monkeypatch):
+def test_huge_weights_sample_by_the_weights_and_report_finite_statistics(data, case, loaded):
     """``weight_awr`` of 1e308 (the cumulative sum overflowed: every draw was the last row, a frame
     the episode-tail mask had set to 0) and ``--expert-weight 1e306``."""
-    from deas_vla.finetune import FrameSource, finetune
+    from deas_vla.finetune import finetune
 
     tmp = data["tmp"]
     n_experts, n = 10 + 12 + 11, len(data["adv"])
@@ -683,11 +683,6 @@ def test_huge_weights_sample_by_the_weights_and_report_finite_statistics(data, c
     else:
         kw = dict(dataset=[str(data["experts"]), str(data["rollouts"])], scores=[str(data["scores"])])
         kw["expert_weight"] = 1e307  # 24 drawable expert frames: the sum overflows
-    loaded = []
-    original = FrameSource.__getitem__
-    monkeypatch.setattr(
-        FrameSource, "__getitem__", lambda self, row: loaded.append(int(row)) or original(self, row)
-    )
     out = finetune(
         _cfg(
             data,

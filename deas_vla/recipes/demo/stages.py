@@ -561,6 +561,8 @@ def finetune_stage(
     settings its data depends on; ``trainer``: a key of :data:`TRAINERS`; ``after``: the settings of
     the stage its data comes from when ``critic`` is not given (the rollouts', or the base's for data
     without rollouts)."""
+    if trainer == "lerobot-train" and mode != "bc":
+        raise ValueError(f"stage {policy}: lerobot-train runs BC only, not mode {mode!r}")
     folder = "policy_" + policy.replace("-", "_")
 
     def settings(c: DemoConfig) -> dict[str, Any]:
