@@ -81,6 +81,7 @@ def test_method_table_costs_and_selection() -> None:
         "bc-demos",
         "bc-all",
         "awr",
+        "advantage-filtered",
         "advantage-conditioned",
         "distill",
         "iql-h1",
@@ -92,7 +93,18 @@ def test_method_table_costs_and_selection() -> None:
         "finetuned-deas",
     ]
     costs = {m.name: m.cost(10) for m in METHODS.values()}
-    one_x = ["base", "filtered-bc", "filtered-bc-lerobot", "bc-demos", "bc-all", "awr", "advantage-conditioned", "distill", "finetuned"]
+    one_x = [
+        "base",
+        "filtered-bc",
+        "filtered-bc-lerobot",
+        "bc-demos",
+        "bc-all",
+        "awr",
+        "advantage-filtered",
+        "advantage-conditioned",
+        "distill",
+        "finetuned",
+    ]
     assert [n for n, c in costs.items() if c == 1] == one_x
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
     # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy

@@ -439,18 +439,21 @@ def test_the_demo_builds_the_new_methods_from_their_own_stages():
     from deas_vla.recipes.demo.workbench import policy_sources
     from deas_vla.recipes.methods import METHODS
 
-    cfg = DemoConfig(policy="diffusion", quick=True, methods=("advantage-conditioned", "distill")).resolved()
-    assert cfg.policies_needed() == ["base", "advantage-conditioned", "distill"]
-    assert cfg.critics_needed() == ["deas"]  # the labels and the guided collection need the DEAS critic
-    assert METHODS["advantage-conditioned"].cost(10) == METHODS["distill"].cost(10) == 1
+    new = ("advantage-filtered", "advantage-conditioned", "distill")
+    cfg = DemoConfig(policy="diffusion", quick=True, methods=new).resolved()
+    assert cfg.policies_needed() == ["base", *new]
+    assert cfg.critics_needed() == ["deas"]  # the labels, the filter and the guided collection need the DEAS critic
+    assert {METHODS[name].cost(10) for name in new} == {1}
     folders = finetuned_policies()
     sources = policy_sources(cfg)
-    for name in ("advantage-conditioned", "distill"):
+    for name in new:
         assert sources[name].endswith(folders[name])
     settings = stage_settings(cfg)
     # distill's data depends on N (best-of-N at collection), the conditioned policy on the DEAS critic
     assert settings["policy_distill"]["n"] == settings["guided_rollouts"]["n"] == cfg.n
     assert settings["policy_advantage_conditioned"]["horizon"] == cfg.horizon
+    # the filtered and the conditioned policy train on the same scores of the same rollouts
+    assert settings["policy_advantage_filtered"] == settings["policy_advantage_conditioned"] == settings["policy_awr"]
     anchor = DemoConfig(policy="diffusion", quick=True, methods=("filtered-bc", "filtered-bc-lerobot")).resolved()
     both = stage_settings(anchor)
     # the anchor trains on filtered-bc's data by lerobot-train; filtered-bc's own settings are unchanged

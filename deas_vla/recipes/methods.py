@@ -99,6 +99,13 @@ METHODS: dict[str, Method] = {
             "min(exp(A / beta), 20) of the DEAS critic (normalised to mean 1)",
         ),
         Method(
+            "advantage-filtered",
+            "Advantage-filtered BC, DEAS advantages (fine-tuned)",
+            policy="advantage-filtered",
+            description="the base policy fine-tuned on the BC demos (weight 1) + the rollout frames whose DEAS "
+            "advantage is in the top 30% (1[A >= the 70% quantile]), failed episodes' frames included",
+        ),
+        Method(
             "advantage-conditioned",
             "Advantage-conditioned (RECAP, fine-tuned)",
             policy="advantage-conditioned",

@@ -583,6 +583,13 @@ def finetune_stage(
     )
 
 
+def deas_weighted_stage(mode: str) -> Stage:
+    """The stage of the policy fine-tuned by ``finetune --mode <mode>`` on the BC demos + the
+    rollouts scored by the DEAS critic (the policy is named after the mode)."""
+    extra = (("scores", CRITICS["deas"].settings),)
+    return finetune_stage(mode, demos_and_deas_weighted_rollouts, mode=mode, critic="deas", extra=extra)
+
+
 def critic_stage(name: str) -> Stage:
     """The stage that trains the critic kind ``name`` on the rollouts."""
     kind = CRITICS[name]
@@ -647,16 +654,9 @@ STAGES: tuple[Stage, ...] = (
     ),
     finetune_stage("bc-demos", demos_only, after=bc_settings),
     finetune_stage("bc-all", demos_and_rollouts),
-    finetune_stage(
-        "awr", demos_and_deas_weighted_rollouts, mode="awr", critic="deas", extra=(("scores", CRITICS["deas"].settings),)
-    ),
-    finetune_stage(
-        "advantage-conditioned",
-        demos_and_deas_weighted_rollouts,
-        mode="advantage-conditioned",
-        critic="deas",
-        extra=(("scores", CRITICS["deas"].settings),),
-    ),
+    deas_weighted_stage("awr"),
+    deas_weighted_stage("advantage-filtered"),
+    deas_weighted_stage("advantage-conditioned"),
     finetune_stage(
         "distill",
         demos_and_guided_successes,
