@@ -145,19 +145,20 @@ def test_diffusion_protocol_and_two_rounds(tmp_path: Path) -> None:
     copy.reset(7)
     np.testing.assert_allclose(run_episode(env, copy, 7, record=False).actions, ep.actions, atol=1e-6)
 
-    # advantage-filtered on the same folder: only its fine-tune and evaluation are new; it draws the
-    # demos at the --finetune-demo-share and, of the rollouts, only the frames the scores label positive
+    # advantage-filtered on the same folder, without the share: only its fine-tune and evaluation are
+    # new (the share-0.25 fine-tunes it does not run stay); of the rollouts it draws only the frames
+    # the scores label positive
     from dataclasses import replace
 
     critic_stamp = (run / "critic_h16" / "model.safetensors").stat().st_mtime_ns
-    filtered = run_demo(replace(cfg, rounds=1, methods=("base", "advantage-filtered")))
+    filtered = run_demo(replace(cfg, rounds=1, methods=("base", "advantage-filtered"), finetune_demo_share=None))
     assert [r.name for r in filtered["results"]] == ["base", "advantage-filtered"]
     assert (run / "critic_h16" / "model.safetensors").stat().st_mtime_ns == critic_stamp
     assert (run / "policy_awr" / "model.safetensors").stat().st_mtime_ns == base_stamp
     folder = run / "policy_advantage_filtered"
     info = json.loads((folder / "train_info.json").read_text())
     assert info["from"] == str(run / "diffusion_policy") and info["mode"] == "advantage-filtered"
-    assert info["scores"] == [str(run / "scores")] and info["batch_shares"] == pytest.approx([0.25, 0.75])
+    assert info["scores"] == [str(run / "scores")]
     weights = json.loads((folder / "weights.json").read_text())
     assert [d["scores"] for d in weights["datasets"]] == [None, str(run / "scores" / "scores.parquet")]
     assert 0 < weights["stats"]["zero_fraction"] < 1  # the rollout frames labelled negative are never drawn

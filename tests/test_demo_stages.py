@@ -62,6 +62,31 @@ def test_a_fine_tune_is_one_record(tmp_path: Path) -> None:
     assert folders.index("critic_qc") > folders.index("policy_bc_all")  # QC bootstraps from the actor
 
 
+def test_a_run_keeps_the_fine_tunes_it_does_not_run_and_drops_a_stale_one_it_runs(tmp_path: Path) -> None:
+    """The share-0.75 fine-tunes stay when ``--methods base,distill`` runs without the share, and
+    the record they were made with stays beside them: a later run that asks for one with other
+    settings still finds it stale and drops it."""
+    shared = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), finetune_demo_share=0.75)
+    made = shared.resolved().stage_settings(needed_only=True)  # the default methods: awr among them
+    run = shared.resolved().run_dir
+    for name in made:
+        (run / name).mkdir(parents=True)
+    (run / "stages.json").write_text(json.dumps(made))
+    distill = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), methods=("base", "distill"))
+    needed = distill.resolved().stage_settings(needed_only=True)
+    assert "policy_distill" in needed and "policy_awr" not in needed and "rollouts" in needed
+    assert prepare_stages(run, needed) == []
+    assert (run / "policy_awr").is_dir()
+    record = json.loads((run / "stages.json").read_text())
+    assert record["policy_awr"] == made["policy_awr"] and record["policy_distill"] == needed["policy_distill"]
+    # asked for without the share, the share-0.75 awr is stale: dropped, and the new settings recorded
+    awr = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), methods=("awr",)).resolved()
+    assert prepare_stages(run, awr.stage_settings(needed_only=True)) == ["policy_awr"]
+    assert not (run / "policy_awr").exists() and (run / "rollouts").is_dir()
+    # every stage's settings, needed or not, are still what the record of all stages holds
+    assert awr.stage_settings()["policy_awr"] == awr.stage_settings(needed_only=True)["policy_awr"]
+
+
 # ---- --critic-encoder: which frozen features the pixel critics read ---------------------------------------
 def _pixels(tmp_path: Path, **kw: object) -> DemoConfig:
     return DemoConfig(policy="diffusion", observation="pixels", quick=True, output=str(tmp_path), **kw).resolved()

@@ -83,7 +83,9 @@ def run_demo(cfg: DemoConfig) -> dict[str, Any]:
     methods = cfg.method_entries()
     torch.set_num_threads(cfg.threads)
     run = DemoRun(cfg, RobosuiteEnv(cfg.env_config()))
-    prepare_stages(run.dir, cfg.stage_settings(), renamed=renamed_folders(cfg))
+    # only the stages this run needs are compared with their record: a fine-tune that another
+    # --methods or --finetune-demo-share made stays, with its record, for a run that asks for it
+    prepare_stages(run.dir, cfg.stage_settings(needed_only=True), renamed=renamed_folders(cfg))
     (run.dir / "demo_config.json").write_text(json.dumps(dataclasses.asdict(cfg), indent=2))
     timer = StageTimer(run.dir, say=print if cfg.progress else (lambda *a, **k: None))
     run_stages(run, timer)

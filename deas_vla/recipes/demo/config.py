@@ -333,9 +333,10 @@ class DemoConfig(ExecutorOptions):
         """The critics' training seed: ``--critic-seed``, else ``--seed``."""
         return self.seed if self.critic_seed is None else self.critic_seed
 
-    def stage_settings(self) -> dict[str, dict[str, Any]]:
-        """Every stage folder -> what its output depends on (:data:`~deas_vla.recipes.demo.stages.STAGES`)."""
-        return stage_settings(self)
+    def stage_settings(self, needed_only: bool = False) -> dict[str, dict[str, Any]]:
+        """Every stage folder (``needed_only``: of the stages these settings run) -> what its output
+        depends on (:data:`~deas_vla.recipes.demo.stages.STAGES`)."""
+        return stage_settings(self, needed_only)
 
 
 def _alias(name: str) -> str:

@@ -673,11 +673,13 @@ def finetuned_policies() -> dict[str, str]:
     return {s.policy: s.folder for s in STAGES if s.policy is not None}
 
 
-def stage_settings(cfg: DemoConfig) -> dict[str, dict[str, Any]]:
-    """Every folder any stage writes -> what it depends on (each includes the stages before it)."""
+def stage_settings(cfg: DemoConfig, needed_only: bool = False) -> dict[str, dict[str, Any]]:
+    """Every folder any stage writes (``needed_only``: only the stages ``cfg`` runs) -> what it
+    depends on (each includes the stages before it)."""
     out: dict[str, dict[str, Any]] = {}
     for stage in STAGES:
-        out.update(stage.outputs(cfg))
+        if not needed_only or stage.needed(cfg):
+            out.update(stage.outputs(cfg))
     return out
 
 
