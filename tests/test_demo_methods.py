@@ -74,7 +74,7 @@ def test_mcnemar_matches_scipy_binomtest_and_pairs_outcomes() -> None:
 
 # ---- the method table -------------------------------------------------------------------------------
 def test_method_table_costs_and_selection() -> None:
-    assert list(METHODS) == [
+    table = [
         "base",
         "filtered-bc",
         "filtered-bc-lerobot",
@@ -92,19 +92,10 @@ def test_method_table_costs_and_selection() -> None:
         "finetuned",
         "finetuned-deas",
     ]
+    assert list(METHODS) == table
     costs = {m.name: m.cost(10) for m in METHODS.values()}
-    one_x = [
-        "base",
-        "filtered-bc",
-        "filtered-bc-lerobot",
-        "bc-demos",
-        "bc-all",
-        "awr",
-        "advantage-filtered",
-        "advantage-conditioned",
-        "distill",
-        "finetuned",
-    ]
+    ten_x = ("iql-h1", "qc", "deas", "deas-softmax", "deas-base", "finetuned-deas")
+    one_x = [name for name in table if name not in ten_x]
     assert [n for n, c in costs.items() if c == 1] == one_x
     assert METHODS["qc"].critic == "qc" and METHODS["iql-h1"].selection == "first-action"
     # the RL methods run over the actor (bc-all where fine-tuned), deas-base over the base policy

@@ -66,9 +66,9 @@ def test_a_run_keeps_the_fine_tunes_it_does_not_run_and_drops_a_stale_one_it_run
     """The share-0.75 fine-tunes stay when ``--methods base,distill`` runs without the share, and
     the record they were made with stays beside them: a later run that asks for one with other
     settings still finds it stale and drops it."""
-    shared = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), finetune_demo_share=0.75)
-    made = shared.resolved().stage_settings(needed_only=True)  # the default methods: awr among them
-    run = shared.resolved().run_dir
+    shared = DemoConfig(policy="diffusion", quick=True, output=str(tmp_path), finetune_demo_share=0.75).resolved()
+    made = shared.stage_settings(needed_only=True)  # the default methods: awr among them
+    run = shared.run_dir
     for name in made:
         (run / name).mkdir(parents=True)
     (run / "stages.json").write_text(json.dumps(made))
